@@ -24,6 +24,71 @@ import numpy as np
 MOVING_RAD_S = 0.1     # |ω_R| + |ω_L| above which the first sample counts as mid-walk
 
 
+def regressors(y1r, y2r, y3r, y1l, y2l, y3l, y3_ar, y3_al, y3_tr, y3_tl, lam, b):
+    """
+    Return the regressors and targets of (5.6)/(5.7) filtered, (5.9).
+
+    φ_R = (F[η̈_R], F[η̈_L], F[α̇ η̇_L]), φ_L = (F[η̈_L], F[η̈_R],
+    F[−α̇ η̇_R]) and z = F[τ] − b F[η̇] per wheel, from the three filter stages y1, y2, y3 of
+    the wheel angles (F[η̈] = s² F[η], F[η̇] = s F[η]) and the last stage of the others.
+    Returns (F[η̈_R], F[η̈_L], F[α̇ η̇_L], F[−α̇ η̇_R], z_R, z_L).
+    """
+    l2 = lam * lam
+    return (l2 * (y1r - 2.0 * y2r + y3r), l2 * (y1l - 2.0 * y2l + y3l), y3_ar, y3_al,
+            y3_tr - b * (lam * (y2r - y3r)), y3_tl - b * (lam * (y2l - y3l)))
+
+
+def least_squares(t0, t1, t2, p00, p01, p02, p11, p12, p22, acc_r, acc_l, f_ar, f_al, z_r,
+                  z_l, alpha, forget, p_max):
+    """
+    Run the least-squares step of one walker.
+
+    The normalised RLS step (5.11) with the right wheel's regressor (acc_r, acc_l, f_ar)
+    and target z_r, then the left wheel's (acc_l, acc_r, f_al), z_l; then the forgetting
+    factor ``forget`` with the trace of P held at most ``p_max``. Returns θ and P's six
+    entries (p00, p01, p02, p11, p12, p22).
+    """
+    for wheel in range(2):
+        if wheel == 0:
+            f0, f1, f2, z = acc_r, acc_l, f_ar, z_r
+        else:
+            f0, f1, f2, z = acc_l, acc_r, f_al, z_l
+        inv = 1.0 / math.sqrt(1.0 + alpha * (f0 * f0 + f1 * f1 + f2 * f2))   # 1/m_s (5.11)
+        q0, q1, q2 = f0 * inv, f1 * inv, f2 * inv
+        g0 = p00 * q0 + p01 * q1 + p02 * q2                    # P φ (P symmetric)
+        g1 = p01 * q0 + p11 * q1 + p12 * q2
+        g2 = p02 * q0 + p12 * q1 + p22 * q2
+        idn = 1.0 / (1.0 + (q0 * g0 + q1 * g1 + q2 * g2))
+        c = (z * inv - (q0 * t0 + q1 * t1 + q2 * t2)) * idn    # ε of (5.11) / denom
+        t0, t1, t2 = t0 + g0 * c, t1 + g1 * c, t2 + g2 * c
+        p00, p01, p02 = p00 - g0 * g0 * idn, p01 - g0 * g1 * idn, p02 - g0 * g2 * idn
+        p11, p12, p22 = p11 - g1 * g1 * idn, p12 - g1 * g2 * idn, p22 - g2 * g2 * idn
+    f = forget
+    tr = (p00 + p11 + p22) * f
+    if tr > p_max:
+        f *= p_max / tr
+    return t0, t1, t2, p00 * f, p01 * f, p02 * f, p11 * f, p12 * f, p22 * f
+
+
+def project(t1, t2, t3, m_lo, m_hi, d_hi, r, wheel_mass, wheel_inertia, half_track):
+    """
+    Project θ onto physically possible values (ERRATA 13).
+
+    The load mass from θ1 + θ2 (ERRATA 14) clamped to [m_lo, m_hi], θ1 − θ2 (the inertia)
+    kept positive, θ3 in [0, the largest CG offset d_hi].
+    """
+    r2 = r * r
+    s = t1 + t2
+    s_lo = (m_lo + 2.0 * wheel_mass) * r2 / 2.0 + wheel_inertia
+    s_hi = (m_hi + 2.0 * wheel_mass) * r2 / 2.0 + wheel_inertia
+    s = s_hi if s > s_hi else (s_lo if s < s_lo else s)
+    dif = max(t1 - t2, wheel_inertia + 1e-6)                  # I > 0, θ1 − |θ2| > 0
+    m_c = 2.0 * (s - wheel_inertia) / r2 - 2.0 * wheel_mass
+    hi = d_hi * m_c * r2 / (2.0 * half_track)
+    t3 = max(t3, 0.0)
+    return 0.5 * (s + dif), 0.5 * (s - dif), (hi if t3 > hi else t3)
+
+
 class RLSIdentifier:
     """Estimates θ = (θ1, θ2, θ3) of (5.2), and from it the load mass and CG offset."""
 
@@ -173,18 +238,14 @@ class RLSIdentifier:
             self._update_float(elapsed)
             return True
         self._run_filters()
-        lam = self._lam_d
-        l2 = lam * lam
-        y1, y2, y3 = self.filters
+        from . import fused                  # the batch least squares, walker by walker
         w = self.walker
-        b = w.motor_damping
-        phi = np.empty((2, 3, self.batch))
-        # F[η̈] = s² F[η], F[η̇] = s F[η]; (5.6)/(5.7) filtered, (5.9)
-        np.multiply(y1[0:2] - 2.0 * y2[0:2] + y3[0:2], l2, out=phi[0, 0:2])
-        phi[1, 0], phi[1, 1] = phi[0, 1], phi[0, 0]
-        phi[0, 2], phi[1, 2] = y3[2], y3[3]
-        z = y3[4:6] - (b * lam) * (y2[0:2] - y3[0:2])
-        self._least_squares(phi, z, elapsed)
+        if fused.rls_update(self.filters, self._thb, self._Pb, self.excitation, self._lam_d,
+                            w.motor_damping, self.alpha, self.threshold,
+                            math.exp(self.beta * elapsed), self.p_max, self.m_lo, self.m_hi,
+                            self.d_hi, w.wheel_radius, w.wheel_mass, w.wheel_inertia,
+                            w.half_track):
+            self.updates += 1
         return True
 
     # A batch does not filter sample by sample: the samples wait in a buffer until the next
@@ -229,8 +290,10 @@ class RLSIdentifier:
         An, W = self._block(n)
         f = self.filters
         shape = f.shape
-        out = An @ f.reshape(3, -1)
-        out += W @ U.reshape(n, -1)
+        # einsum, not BLAS: a multithreaded BLAS keeps a thread spinning on the other core
+        # after each call, which halves the speed of everything else on a 2-core computer
+        out = np.einsum('ij,jk->ik', An, f.reshape(3, -1))
+        out += np.einsum('ij,jk->ik', W, U.reshape(n, -1))
         self.filters = out.reshape(shape)
 
     def _filter_float(self, a, u):
@@ -260,113 +323,23 @@ class RLSIdentifier:
                         f16, f17]
 
     def _update_float(self, elapsed):
-        """Take the least-squares step of :meth:`_least_squares`, one walker, Python floats."""
+        """Take the least-squares step of one walker on Python floats (:func:`least_squares`)."""
         f = self.filters
-        lam = self._lam_d
-        l2 = lam * lam
-        acc_r = l2 * (f[0] - 2.0 * f[1] + f[2])
-        acc_l = l2 * (f[3] - 2.0 * f[4] + f[5])
-        b = self.walker.motor_damping
-        z1 = f[14] - b * (lam * (f[1] - f[2]))
-        z2 = f[17] - b * (lam * (f[4] - f[5]))
-        phi1 = (acc_r, acc_l, f[8])
-        phi2 = (acc_l, acc_r, f[11])
-        n1 = phi1[0] * phi1[0] + phi1[1] * phi1[1] + phi1[2] * phi1[2]
-        n2 = phi2[0] * phi2[0] + phi2[1] * phi2[1] + phi2[2] * phi2[2]
-        ex = n1 + n2
+        acc_r, acc_l, f_ar, f_al, z_r, z_l = regressors(
+            f[0], f[1], f[2], f[3], f[4], f[5], f[8], f[11], f[14], f[17], self._lam_d,
+            self.walker.motor_damping)
+        ex = (acc_r * acc_r + acc_l * acc_l + f_ar * f_ar) + (acc_l * acc_l + acc_r * acc_r
+                                                              + f_al * f_al)
         self.excitation = ex
         if not ex > self.threshold:
             return
-        t0, t1, t2 = self._th
-        p00, p01, p02, p11, p12, p22 = self._p
-        for (f0, f1, f2), z, nn in ((phi1, z1, n1), (phi2, z2, n2)):
-            inv = 1.0 / math.sqrt(1.0 + self.alpha * nn)              # 1/m_s (5.11)
-            q0, q1, q2 = f0 * inv, f1 * inv, f2 * inv
-            g0 = p00 * q0 + p01 * q1 + p02 * q2                        # P φ (P symmetric)
-            g1 = p01 * q0 + p11 * q1 + p12 * q2
-            g2 = p02 * q0 + p12 * q1 + p22 * q2
-            idn = 1.0 / (1.0 + (q0 * g0 + q1 * g1 + q2 * g2))
-            c = (z * inv - (q0 * t0 + q1 * t1 + q2 * t2)) * idn        # ε of (5.11) / denom
-            t0, t1, t2 = t0 + g0 * c, t1 + g1 * c, t2 + g2 * c
-            p00 -= g0 * g0 * idn
-            p01 -= g0 * g1 * idn
-            p02 -= g0 * g2 * idn
-            p11 -= g1 * g1 * idn
-            p12 -= g1 * g2 * idn
-            p22 -= g2 * g2 * idn
-        f = math.exp(self.beta * elapsed)                              # forgetting
-        tr = (p00 + p11 + p22) * f
-        if tr > self.p_max:
-            f *= self.p_max / tr
-        self._p = (p00 * f, p01 * f, p02 * f, p11 * f, p12 * f, p22 * f)
-        self._th = self._project_float(t0, t1, t2)
-        self.updates += 1
-
-    def _project_float(self, t1, t2, t3):
-        """:meth:`_project` on Python floats."""
+        out = least_squares(*self._th, *self._p, acc_r, acc_l, f_ar, f_al, z_r, z_l,
+                            self.alpha, math.exp(self.beta * elapsed), self.p_max)
+        self._p = out[3:]
         w = self.walker
-        r2 = w.wheel_radius ** 2
-        s = t1 + t2
-        s_lo = (self.m_lo + 2.0 * w.wheel_mass) * r2 / 2.0 + w.wheel_inertia
-        s_hi = (self.m_hi + 2.0 * w.wheel_mass) * r2 / 2.0 + w.wheel_inertia
-        s = s_hi if s > s_hi else (s_lo if s < s_lo else s)
-        dif = max(t1 - t2, w.wheel_inertia + 1e-6)
-        t1, t2 = 0.5 * (s + dif), 0.5 * (s - dif)
-        m_c = 2.0 * (s - w.wheel_inertia) / r2 - 2.0 * w.wheel_mass
-        hi = self.d_hi * m_c * r2 / (2.0 * w.half_track)
-        t3 = max(t3, 0.0)
-        return t1, t2, (hi if t3 > hi else t3)
-
-    # ------------------------------------------------------------- least squares
-    def _least_squares(self, phi, z, elapsed):
-        """Run the batch least-squares step: regressors phi (2, 3, B), targets z (2, B)."""
-        nn = np.einsum('ijb,ijb->ib', phi, phi)
-        ex = nn[0] + nn[1]
-        self.excitation = ex
-        on = ex > self.threshold
-        if not np.any(on):
-            return
-        theta, P = self._thb, self._Pb
-        inv = 1.0 / np.sqrt(1.0 + self.alpha * nn)                    # 1/m_s (5.11)
-        for i in (0, 1):
-            q = phi[i] * inv[i]
-            g = np.einsum('ijb,jb->ib', P, q)                          # P φ
-            idn = 1.0 / (1.0 + np.einsum('ib,ib->b', q, g))
-            c = z[i] * inv[i]
-            c -= np.einsum('ib,ib->b', q, theta)                       # ε of (5.11)
-            c *= idn
-            theta = theta + g * c
-            gg = g[:, None] * g[None, :]
-            gg *= idn
-            P = P - gg
-        f = math.exp(self.beta * elapsed)                              # forgetting
-        tr = (P[0, 0] + P[1, 1] + P[2, 2]) * f
-        scale = np.where(tr > self.p_max, (f * self.p_max) / np.maximum(tr, 1e-300), f)
-        P *= scale
-        theta = self._project(theta)
-        self._thb = np.where(on, theta, self._thb)
-        self._Pb = np.where(on, P, self._Pb)
+        self._th = project(out[0], out[1], out[2], self.m_lo, self.m_hi, self.d_hi,
+                           w.wheel_radius, w.wheel_mass, w.wheel_inertia, w.half_track)
         self.updates += 1
-
-    def _project(self, theta):
-        """Projection onto physically possible values (ERRATA 13); theta (3, ...)."""
-        w = self.walker
-        r2 = w.wheel_radius ** 2
-        t1, t2, t3 = theta[0], theta[1], theta[2]
-        # load mass from θ1 + θ2 (ERRATA 14), clamped; θ1 − θ2 (inertia) kept
-        s = t1 + t2
-        s_lo = (self.m_lo + 2.0 * w.wheel_mass) * r2 / 2.0 + w.wheel_inertia
-        s_hi = (self.m_hi + 2.0 * w.wheel_mass) * r2 / 2.0 + w.wheel_inertia
-        s = np.minimum(np.maximum(s, s_lo), s_hi)
-        dif = np.maximum(t1 - t2, w.wheel_inertia + 1e-6)       # I > 0, θ1 − |θ2| > 0
-        out = np.empty_like(theta)
-        np.add(s, dif, out=out[0])
-        np.subtract(s, dif, out=out[1])
-        out[0:2] *= 0.5
-        m_c = 2.0 * (s - w.wheel_inertia) / r2 - 2.0 * w.wheel_mass
-        hi = self.d_hi * m_c * r2 / (2.0 * w.half_track)
-        np.minimum(np.maximum(t3, 0.0), hi, out=out[2])
-        return out
 
     # ------------------------------------------------------------------ outputs
     def estimate(self):

@@ -532,193 +532,6 @@ def _record(rec, t, x, y, a, xr, yr, ar, errs, tr, tl, wr, wl, vr, vl, wheel_ref
 _SIGN = np.array([[1.0], [-1.0]])
 
 
-class _Stacked:
-    """
-    A ReducedModel for a batch with the wheel pair stacked: (2, B) arrays, rows (R, L).
-
-    The formulas of :class:`~iwalker_ros.core.model.ReducedModel`, evaluated in the modal
-    coordinates S = R + L, D = R − L where M̄ is diagonal (m_S = θ1 + θ2, m_D = θ1 − θ2) and
-    C̄ η̇ = (b S − c D², b D + c D S)/… with c = θ3 r/2L; every constant is a full (2, B)
-    array so that each step is a few contiguous array operations (no broadcasting).
-    """
-
-    def __init__(self, t1, t2, t3, b, r, L, B):
-        def rows(a, z):
-            out = np.empty((2, B))
-            out[0], out[1] = a, z
-            return out
-
-        mS, mD = t1 + t2, t1 - t2
-        c = t3 * r / (2.0 * L)                    # k = θ3 α̇ = c (ω_R − ω_L)
-        self.b = b
-        # accel: ½ M̄⁻¹ (τ − C̄ η̇) in (S, D), then R = S' + D', L = S' − D'
-        self.IM = rows(0.5 / mS, 0.5 / mD)
-        self.BIM = self.IM * b
-        self.NIM = rows(0.5 * c / mS, -0.5 * c / mD)
-        # mass_times + coriolis: ½ (M̄ u + C̄ η̇) in (S, D)
-        self.MH = rows(0.5 * mS, 0.5 * mD)
-        self.NH = rows(-0.5 * c, 0.5 * c)
-        self.B = B
-        self._m, self._q, self._t, self._h = (np.empty((2, B)) for _ in range(4))
-        # their rows, made once (a view costs as much as a small array operation)
-        self._m0, self._m1 = self._m
-        self._q0, self._q1 = self._q
-        self._t0, self._t1 = self._t
-        self._h0, self._h1 = self._h
-
-    def _modal_quad(self, V):
-        """Vm = (S, D) of the wheel pair V, and Q = (D², D S)."""
-        V0, V1 = V
-        m0, m1 = self._m0, self._m1
-        np.add(V0, V1, out=m0)
-        np.subtract(V0, V1, out=m1)
-        np.multiply(m1, m1, out=self._q0)
-        np.multiply(m1, m0, out=self._q1)
-        return self._m, self._q
-
-    def accel(self, V, TM, out):
-        """η̈ = M̄⁻¹ (τ − C̄ η̇) into out; TM = (τ_R + τ_L, τ_R − τ_L)."""
-        Vm, Q = self._modal_quad(V)
-        H, t = self._t, out
-        np.multiply(TM, self.IM, out=H)
-        np.multiply(Vm, self.BIM, out=t)
-        H -= t
-        np.multiply(Q, self.NIM, out=t)
-        H += t
-        np.add(self._t0, self._t1, out=out[0])        # back to the wheels
-        np.subtract(self._t0, self._t1, out=out[1])
-        return out
-
-    def torque(self, U, V, out):
-        """M̄ U + C̄(V) V into out."""
-        U0, U1 = U
-        np.add(U0, U1, out=self._t0)
-        np.subtract(U0, U1, out=self._t1)
-        H = np.multiply(self._t, self.MH, out=self._h)
-        Vm, Q = self._modal_quad(V)
-        t = self._t
-        np.multiply(Vm, 0.5 * self.b, out=t)
-        H += t
-        np.multiply(Q, self.NH, out=t)
-        H += t
-        np.add(self._h0, self._h1, out=out[0])
-        np.subtract(self._h0, self._h1, out=out[1])
-        return out
-
-
-def _cos_sin_small(phi):
-    """
-    Return (cos φ, sin φ), by their series for small angles.
-
-    Exact to rounding for |φ| <= 0.1 rad at a third of the cost of np.cos + np.sin or less
-    (the series is cut where its next term is below 1e-16 for the largest |φ|); larger angles
-    go to np.cos and np.sin.
-    """
-    m = max(float(np.max(phi)), -float(np.min(phi))) if phi.size else 1.0
-    if m > 0.1:
-        return np.cos(phi), np.sin(phi)
-    p2 = phi * phi
-    if m <= 0.0065:                 # next terms φ⁶/720, φ⁷/5040 below 1e-16 (relative)
-        c = p2 * (1.0 / 24.0)
-        sn = p2 * (1.0 / 120.0)
-    elif m <= 0.037:                # φ⁸/40320, φ⁹/362880
-        c = p2 * (-1.0 / 720.0)
-        c += 1.0 / 24.0
-        c *= p2
-        sn = p2 * (-1.0 / 5040.0)
-        sn += 1.0 / 120.0
-        sn *= p2
-    else:
-        c = p2 * (1.0 / 40320.0)
-        c -= 1.0 / 720.0
-        c *= p2
-        c += 1.0 / 24.0
-        c *= p2
-        sn = p2 * (1.0 / 362880.0)
-        sn -= 1.0 / 5040.0
-        sn *= p2
-        sn += 1.0 / 120.0
-        sn *= p2
-    c -= 0.5
-    c *= p2
-    c += 1.0
-    sn -= 1.0 / 6.0
-    sn *= p2
-    sn += 1.0
-    sn *= phi
-    return c, sn
-
-
-def _cumsum_rows(x, out):
-    """np.cumsum(x, axis=0, out=out) for a few long rows (a row at a time is 3x faster)."""
-    np.copyto(out[0], x[0])
-    for i in range(1, len(x)):
-        np.add(out[i - 1], x[i], out=out[i])
-    return out
-
-
-def _clip1(x):
-    return np.minimum(np.maximum(x, -1.0), 1.0)
-
-
-class _BatchObserver:
-    """The observers of :mod:`.observers` on stacked (2, B) arrays (same update order)."""
-
-    def __init__(self, kind, model, g, Y):
-        self.kind, self.model = kind, model
-        self.P, self.V, self.X = Y.copy(), np.zeros_like(Y), np.zeros_like(Y)
-        self._A, self._t, self._u = (np.empty_like(Y) for _ in range(3))
-        if kind == 'smo':
-            self.a1, self.a2 = g['smo_a1'], g['smo_a2']
-            self.k1, self.k2, self.bd = g['smo_k1'], g['smo_k2'], g['smo_boundary']
-        elif kind == 'hgo':
-            e = g['hgo_epsilon']
-            self.l1, self.l2 = g['hgo_a1'] / e, g['hgo_a2'] / e ** 2
-        else:
-            self.wc = 2.0 * math.pi * g['differentiator_cutoff_hz']
-
-    def update(self, Y, TM, dt):
-        """One step with the measurement Y and the applied torque, TM = (τ_R + τ_L, τ_R − τ_L)."""
-        P, V, X, t = self.P, self.V, self.X, self._t
-        if self.kind == 'hgo':
-            A = self.model.accel(V, TM, self._A)
-            np.multiply(X, self.l1, out=t)                     # (4.4)
-            np.subtract(V, t, out=t)
-            t *= dt
-            P += t
-            np.multiply(X, -self.l2, out=t)
-            t += A
-            t *= dt
-            V += t
-            np.subtract(P, Y, out=X)
-        elif self.kind == 'smo':
-            Sg = np.sign(X) if self.bd <= 0.0 else _clip1(X / self.bd)
-            A = self.model.accel(V, TM, self._A)
-            u = self._u
-            dP = np.multiply(X, -self.a1, out=t)               # (4.1)
-            dP += V
-            np.multiply(Sg, self.k1, out=u)
-            dP -= u
-            dP *= dt
-            dV = np.multiply(X, -self.a2, out=u)
-            dV += A
-            dV -= self.k2 * Sg
-            dV *= dt
-            P += dP
-            V += dV
-            np.subtract(P, Y, out=X)
-        else:
-            a = 1.0 - math.exp(-self.wc * dt)
-            D = (Y - P) / dt
-            V += a * (D - V)
-            np.copyto(P, Y)
-        return P, V
-
-
-_TO_MODAL = np.array([[1.0, 1.0], [1.0, -1.0]])      # (R, L) -> (R + L, R − L)
-_TO_WHEELS = 0.5 * _TO_MODAL                         # and back
-
-
 class _BatchPlant:
     """
     RK4 of (2.10)+(2.1) for B walkers in the modal coordinates S = ω_R + ω_L, D = ω_R − ω_L.
@@ -726,165 +539,58 @@ class _BatchPlant:
     With M̄ = [[θ1, θ2], [θ2, θ1]] the dynamics decouple into
     (θ1 + θ2) Ṡ = τ_R + τ_L − b S + θ3 c D² and (θ1 − θ2) Ḋ = τ_R − τ_L − b D − θ3 c D S
     (c = r/2L); RK4 is invariant under this linear change of variables. Per step only the wheel
-    states are integrated; the RK4 stage states are kept so that the pose (x, y, α) is
-    integrated afterwards, in bulk, with the same RK4 weights (:meth:`poses`).
+    states are integrated (:func:`.fused.drive`, into the arrays of this object); the RK4 stage
+    states are kept so that the pose (x, y, α) is integrated afterwards, in bulk, with the same
+    RK4 weights (:meth:`poses`).
     """
 
-    def __init__(self, walker, B, pose0, n_buf):
+    def __init__(self, walker, B, pose0, n_buf, dt):
+        from . import fused                # (numba, imported only for a batch)
+        self._drive, self._poses = fused.drive, fused.poses
         t1, t2, t3 = (np.broadcast_to(np.asarray(v, dtype=float), (B,)).copy()
                       for v in walker.theta())
         b, r, L = walker.motor_damping, walker.wheel_radius, walker.half_track
         c = r / (2.0 * L)
         mS, mD = t1 + t2, t1 - t2
-        self.INVM = np.stack([1.0 / mS, 1.0 / mD])
-        self.BETA = np.stack([b / mS, b / mD])
-        self.G = np.stack([t3 * c / mS, -t3 * c / mD])
+        # Ṡ, Ḋ = M⁻¹ τ − β (S, D) + G (D², D S): the rows (M⁻¹, β, G) for (S, D)
+        self.PL = np.stack([np.stack([1.0 / mS, 1.0 / mD]), np.stack([b / mS, b / mD]),
+                            np.stack([t3 * c / mS, -t3 * c / mD])])
         self.r, self.L = r, L
         self.X = np.zeros((2, B))          # (S, D)
         self.PHI = np.zeros((2, B))        # (θ_R + θ_L, θ_R − θ_L)
         self.E = np.zeros((2, B))          # (θ_R, θ_L)
+        self.TM = np.zeros((2, B))         # the last torque, (τ_R + τ_L, τ_R − τ_L)
         self.pose = tuple(np.full(B, float(v)) for v in pose0)
         self.buf = np.empty((n_buf, 4, 2, B))      # step, RK4 stage, (S, D), walker
         self.sums = np.empty((n_buf, 2, B))        # step, (ΔΦ_S, ΔΦ_D)
         self.n = 0
-        self._A = np.empty((2, B))
-        self._K = np.empty((4, 2, B))              # the four stage derivatives
-        self._T = np.empty((2 * B,))
-        self._BX = np.empty((2, B))
-        self.TM = np.zeros((2, B))                 # the last torque, (τ_R + τ_L, τ_R − τ_L)
-        self._w_dt = None
-        self._view_cache = {}
-        self._X0, self._X1 = self.X
-        self._PHI0, self._PHI1 = self.PHI
-        self._E0, self._E1 = self.E
-        self._Kv = tuple((k, k[0], k[1]) for k in self._K)
-        self._K_flat = self._K.reshape(4, -1)
-        self._T2 = self._T.reshape(2, -1)
+        self.w = np.array([1.0, 2.0, 2.0, 1.0]) * (dt / 6.0)     # the RK4 weights
 
-    def _f(self, X, X0, X1, out, out0, out1):
-        """(Ṡ, Ḋ) = A − β (S, D) + G (D², D S), into out (X0, X1, out0, out1: the rows)."""
-        np.multiply(X1, X1, out=out0)
-        np.multiply(X1, X0, out=out1)
-        out *= self.G
-        BX = np.multiply(self.BETA, X, out=self._BX)
-        out -= BX
-        out += self._A
-        return out
-
-    def _views(self, n):
-        # the array views one step uses, made once (a view costs as much as a small operation)
-        v = self._view_cache.get(n)
-        if v is None:
-            st = self.buf[n]
-            stages = tuple((st[i], st[i][0], st[i][1]) for i in range(1, 4))
-            v = self._view_cache[n] = (st, st.reshape(4, -1), stages,
-                                       self.sums[n].reshape(-1), self.sums[n])
-        return v
-
-    def step(self, TAU, dt):
-        TM, A = self.TM, self._A
-        np.add(TAU[0], TAU[1], out=TM[0])
-        np.subtract(TAU[0], TAU[1], out=TM[1])
-        np.multiply(TM, self.INVM, out=A)
-        X, X0, X1 = self.X, self._X0, self._X1
-        st, st_flat, stages, sums_flat, _ = self._views(self.n)
-        self.n += 1
-        Kv = self._Kv
-        h2 = 0.5 * dt
-        np.copyto(st[0], X)
-        f = self._f
-        k = f(X, X0, X1, *Kv[0])
-        for (Xi, Xi0, Xi1), c, kv in zip(stages, (h2, h2, dt), Kv[1:]):
-            np.multiply(k, c, out=Xi)
-            Xi += X
-            k = f(Xi, Xi0, Xi1, *kv)
-        # the RK4 sums (h/6)(k1 + 2 k2 + 2 k3 + k4) as one (4,) x (4, 2B) product each
-        w = self._w if self._w_dt == dt else self._weights(dt)
-        np.dot(w, st_flat, out=sums_flat)          # kept for poses(): ΔΦ = (h/6) Σ b_i X_i
-        PHI = self.PHI
-        PHI += self._views(self.n - 1)[4]
-        np.dot(w, self._K_flat, out=self._T)
-        X += self._T2
-        P0, P1 = self._PHI0, self._PHI1
-        np.add(P0, P1, out=self._E0)               # (θ_R, θ_L) = ½ (Φ_S ± Φ_D)
-        np.subtract(P0, P1, out=self._E1)
-        self.E *= 0.5
-
-    def _weights(self, dt):
-        self._w, self._w_dt = np.array([1.0, 2.0, 2.0, 1.0]) * (dt / 6.0), dt
-        return self._w
-
-    def wheel_velocity(self):
-        """(ω_R, ω_L) stacked, at the current state."""
-        return np.dot(_TO_WHEELS, self.X)
+    def step(self, law, ed_init, use_ad, h, dt, OB, WD, AD, ED, G, INTEG, MOD, half_b, RAW,
+             TAU):
+        """Run the torque law and the plant for one step, into the next buffer (fused.drive)."""
+        n = self.n
+        self._drive(law, ed_init, use_ad, h, dt, OB, WD, AD, ED, G, INTEG, MOD, half_b, RAW,
+                    TAU, self.PL, self.X, self.PHI, self.E, self.TM, self.buf[n],
+                    self.sums[n], self.w)
+        self.n = n + 1
 
     def poses(self, dt):
         """
         Integrate the pose over the buffered steps; returns (x, y, α) at each step start.
 
-        RK4 for ṗ = (v cos α, v sin α, ω) with v = (r/2) S, ω = c_w D at the stage states:
-        α advances by c_w ΔΦ_D (the RK4 sum of the stage D, kept by :meth:`step`), and the
-        stage headings α_n + δ_i (δ = 0, h/2 ω_1, h/2 ω_2, h ω_3) enter through
-        cos(α_n + δ) = cos α_n (1 − δ²/2) − sin α_n (δ − δ³/6), exact to rounding for the
-        |δ| < 2e-3 rad of a 1 kHz loop (the δ⁴, δ⁵ terms are added at slower rates).
+        :func:`.fused.poses`: RK4 for ṗ = (v cos α, v sin α, ω) at the stage states kept by
+        :meth:`step`, in bulk.
         """
         n = self.n
-        if n == 0:
-            return tuple(np.empty((0,) + p.shape) for p in self.pose)
-        st = self.buf[:n]
-        S, D = st[:, :, 0].transpose(1, 0, 2), st[:, :, 1].transpose(1, 0, 2)  # (4, n, B)
-        dS, dD = self.sums[:n, 0], self.sums[:n, 1]       # RK4 sums (h/6) Σ b_i X_i
-        cw, hr = 0.5 * self.r / self.L, 0.5 * self.r
-        h2, h6 = 0.5 * dt, dt / 6.0
         x0, y0, a0 = self.pose
-        start = np.empty((n + 1,) + a0.shape)
-        start[0] = a0
-        _cumsum_rows(dD, start[1:])
-        start[1:] *= cw
-        start[1:] += a0
-        hi = dt * abs(cw) * 50.0 > 2e-3          # a rough bound of |δ| above 2e-3 rad
-        im = r2 = None
-        for i, (wgt, hh) in enumerate(((2.0, h2), (2.0, h2), (1.0, dt)), start=1):
-            dw = D[i - 1] * (wgt * hh * cw)                  # b δ
-            u = S[i] * dw                                    # b S δ
-            t = u * dw                                       # b² S δ²
-            if im is None:
-                im, r2 = u, t * (0.5 / wgt)
-            else:
-                im += u
-                r2 += t * (0.5 / wgt)                        # Σ b S δ²/2
-            t *= dw                                          # b³ S δ³
-            if hi:
-                t *= 1.0 - dw * dw * (1.0 / (20.0 * wgt * wgt))
-                r2 -= u * dw * dw * dw * (1.0 / (24.0 * wgt ** 3))
-            im -= t * (1.0 / (6.0 * wgt * wgt))              # Σ b S (δ − δ³/6)
-        a = start[:-1]
-        # cos, sin of the headings: a rotation of the block's first heading by small angles
-        cphi, sphi = _cos_sin_small(a - a0)
-        c0, s0 = np.cos(a0), np.sin(a0)
-        ca = cphi * c0
-        ca -= sphi * s0
-        sa = sphi * c0
-        sa += cphi * s0
-        r2 *= -h6
-        r2 += dS                                             # (h/6) Σ b S cos δ
-        im *= h6                                             # (h/6) Σ b S sin δ
-        dx = ca * r2
-        dx -= sa * im
-        dy = sa * r2
-        dy += ca * im
-        xs = np.empty_like(start)
-        ys = np.empty_like(start)
-        xs[0], ys[0] = x0, y0
-        _cumsum_rows(dx, xs[1:])
-        _cumsum_rows(dy, ys[1:])
-        xs[1:] *= hr
-        ys[1:] *= hr
-        xs[1:] += x0
-        ys[1:] += y0
-        self.pose = (xs[-1].copy(), ys[-1].copy(), start[-1].copy())
+        xs, ys, al = (np.empty((n + 1,) + a0.shape) for _ in range(3))
+        cw = 0.5 * self.r / self.L
+        self._poses(self.buf, self.sums, n, x0, y0, a0, cw, 0.5 * self.r, dt,
+                    dt * abs(cw) * 50.0 > 2e-3, xs, ys, al)     # a rough bound of |δ| > 2e-3
+        self.pose = (xs[-1].copy(), ys[-1].copy(), al[-1].copy())
         self.n = 0
-        return xs[:-1], ys[:-1], a
+        return xs[:-1], ys[:-1], al[:-1]
 
 
 class _BatchOdometry:
@@ -893,11 +599,13 @@ class _BatchOdometry:
 
     In the wheel-angle sum P_S and difference P_D the dead reckoning (2.3) telescopes: after
     each sample α = α_0 + c_w (P_D − P_D,0) and the increment is (r/2) ΔP_S at the mid-heading
-    α_0 + c_w ((P_D,k−1 + P_D,k)/2 − P_D,0), so a block of samples is a handful of array
-    operations and one sum, and only the pose after the block is returned.
+    α_0 + c_w ((P_D,k−1 + P_D,k)/2 − P_D,0) (:func:`.fused.dead_reckoning`); only the pose
+    after a block of samples is returned.
     """
 
     def __init__(self, odom):
+        from . import fused
+        self._dead_reckoning = fused.dead_reckoning
         self.x, self.y, self.alpha = (np.array(v, dtype=float) for v in odom.pose())
         lr, ll = (np.asarray(v, dtype=float) for v in odom.last)
         self.S, self.D = lr + ll, lr - ll
@@ -905,71 +613,60 @@ class _BatchOdometry:
 
     def update(self, P):
         """P: (n, 2, B) wheel angles (R, L) of n samples; returns the pose after them."""
-        n = len(P)
-        S = np.empty((n + 1,) + self.S.shape)
-        D = np.empty_like(S)
-        S[0], D[0] = self.S, self.D
-        np.add(P[:, 0], P[:, 1], out=S[1:])
-        np.subtract(P[:, 0], P[:, 1], out=D[1:])
-        dS = S[1:] - S[:-1]
-        phi = D[1:] + D[:-1]                       # mid-heading minus the block's first
-        phi *= 0.5 * self.cw
-        phi -= self.cw * D[0]
-        cphi, sphi = _cos_sin_small(phi)
-        sc = np.einsum('ij,ij->j', dS, cphi)       # Σ Δs cos φ, Σ Δs sin φ
-        ss = np.einsum('ij,ij->j', dS, sphi)
-        ca, sa = np.cos(self.alpha), np.sin(self.alpha)
-        self.x = self.x + self.hr * (ca * sc - sa * ss)
-        self.y = self.y + self.hr * (sa * sc + ca * ss)
-        self.alpha = self.alpha + self.cw * (D[-1] - D[0])
-        self.S, self.D = S[-1].copy(), D[-1].copy()
-        return self.x, self.y, self.alpha
+        self._dead_reckoning(np.ascontiguousarray(P), self.S, self.D, self.x, self.y,
+                             self.alpha, self.cw, self.hr)
+        return self.x.copy(), self.y.copy(), self.alpha.copy()
 
 
 def _run_batch(S, progress):
+    from . import fused
     cfg, dt, B = S.cfg, S.dt, S.B
-    lim = S.walker.torque_limit
     r, L = S.r, S.L
     n_outer = S.n_outer
     # steps per block of bulk work: its (steps, walkers) arrays stay in the cache (~128 kB)
     block = max(4, min(64, 16384 // B))
-    plant = _BatchPlant(S.true_walker, B, S.pose0, block)
+    plant = _BatchPlant(S.true_walker, B, S.pose0, block, dt)
     encoder = Encoder(S.counts, S.noise, S.noise_model, S.seeds, block=256)
     q, has_noise = encoder.q, S.noise > 0.0
     kin = Backstepping(**S.g['backstepping'])
     nom = S.nominal
-    model = _Stacked(nom.theta1, nom.theta2, nom.theta3, nom.b, nom.r, nom.L, B)
-    law = cfg.controller
-    d = S.g['dynamic']
-    kp, kd, lam, k1 = d['kp'], d['kd'], d['smc_lambda'], d['smc_k1']
-    inv_eps = 1.0 / S.smc_eps
-    max_lead = d['max_reference_lead']
-    pi_kp, pi_ki = S.g['pi']['pi_kp'], S.g['pi']['pi_ki']
+
+    def model_rows(t1, t2, t3):
+        return fused.model_rows(t1, t2, t3, nom.b, nom.r, nom.L, B)
+
+    MOD, half_b = model_rows(nom.theta1, nom.theta2, nom.theta3), 0.5 * nom.b
+    law = fused.LAWS[cfg.controller]
+    d, p = S.g['dynamic'], S.g['pi']
+    G = fused.gains(kp=d['kp'], kd=d['kd'], lam=d['smc_lambda'], k1=d['smc_k1'],
+                    inv_eps=1.0 / S.smc_eps, lim=S.walker.torque_limit,
+                    max_lead=d['max_reference_lead'], pi_kp=p['pi_kp'], pi_ki=p['pi_ki'])
     integ = np.zeros((2, B))
     rls = RLSIdentifier(S.walker, batch=B, **S.g['rls']) if S.identify else None
     odom = DeadReckoning(r, L, S.pose0, anchor_time=S.anchor_time)
+    # the observer (its state OB = (P, V, X)); 'none' passes the angles and the true velocity
+    obs_kind = fused.OBSERVERS[cfg.observer]
+    use_obs = obs_kind != 0
+    og = fused.observer_gains(cfg.observer, S.g['observer'], dt)
+    OB = np.zeros((3, 2, B))
+    P, V = OB[0], OB[1]
+    Y = np.empty((2, B))
+    no_noise = np.zeros((2, B))
+    started = False                  # the observer starts at the first measurement
 
-    Ybuf = np.empty((2, B))
-
-    def measure():
-        E = plant.E
-        if q:
-            E = np.floor(E / q, out=Ybuf)
-            E *= q
+    def observe():
+        nonlocal started
+        noise = no_noise
         if has_noise:
             if encoder._i >= encoder.block:
                 encoder._draw()
-            E = np.add(E, encoder._buf[encoder._i], out=Ybuf)
+            noise = encoder._buf[encoder._i]
             encoder._i += 1
-        if E is plant.E:
-            np.copyto(Ybuf, E)
-            return Ybuf
-        return E
+        fused.observe(obs_kind, not started, has_noise, q, noise, Y, OB, og, MOD, dt,
+                      plant.E, plant.TM, plant.X)
+        started = True
 
     # pre-roll at rest (zero torque), as in the one-walker runner (the plant does not move):
     # the odometry anchors on the raw angles, then integrates the observer's
-    obs = None
-    use_obs = cfg.observer != 'none'
     n_pre = S.n_pre
     zero = np.zeros((2, B))
     pre_t = (np.arange(n_pre) - n_pre) * dt
@@ -983,13 +680,7 @@ def _run_batch(S, progress):
     fast_odom = None
     j = k0 = 0
     for k in range(n_pre):
-        Y = measure()
-        P, V = Y, zero
-        if cfg.observer != 'none':
-            if obs is None:
-                obs = _BatchObserver(cfg.observer, model, S.g['observer'], Y)
-            else:
-                P, V = obs.update(Y, plant.TM, dt)
+        observe()
         np.copyto(pre_in[j], P if k > n_raw else Y)
         j += 1
         if j == block or k + 1 == m_anchor or k + 1 == n_pre:
@@ -1000,29 +691,27 @@ def _run_batch(S, progress):
             else:
                 fast_odom.update(pre_in[:j])
             j, k0 = 0, k + 1
-        if rls is not None and rls.update_stacked(dt, Y, V, zero) and cfg.adaptive:
+        if rls is not None and rls.update_stacked(dt, Y, V if use_obs else zero, zero) \
+                and cfg.adaptive:
             th = rls.theta
-            model = _Stacked(th[:, 0], th[:, 1], th[:, 2], nom.b, nom.r, nom.L, B)
-            if obs is not None:
-                obs.model = model
+            MOD = model_rows(th[:, 0], th[:, 1], th[:, 2])
 
     ref = S.ref
     rs = _RefSample()
-    metrics = Metrics(S.transient, lim)
+    metrics = Metrics(S.transient, S.walker.torque_limit)
     nrec = min(B, S.record_walkers) if S.rec_every else 0
     bufs = {'tau': np.empty((block, 2, B)), 'raw': np.empty((block, 2, B))}
-    if cfg.observer != 'none':
+    if use_obs:
         bufs['vel'] = np.empty((block, 2, B))
     if nrec:
         for key, n in (('wd', 2), ('errs', 3), ('odom', 3)):
             bufs[key] = np.zeros((block, n, nrec))
     rec = {k: [] for k in TRACE_KEYS}
     TAU = np.zeros((2, B))
-    WDH, TMP, EP, DEB, SG, UB = (np.empty((2, B)) for _ in range(6))
     errs = np.zeros((3, B))
     WD = np.zeros((2, B))            # η̇_d of the last command
     AD = np.zeros((2, B))            # its backward difference over the command interval
-    ED = None                        # η_d
+    ED = np.zeros((2, B))            # η_d (from the first step on)
     t_cmd, interval, since = None, 0.0, 0.0
     od_buf, n_od, od_t0 = np.empty((n_outer + 1, 2, B)), 0, 0
     opose = tuple(np.full(B, float(v)) for v in S.pose0)
@@ -1033,15 +722,7 @@ def _run_batch(S, progress):
             _flush_batch(metrics, plant, S, k0, j, bufs, rec, nrec)
             k0, j = k, 0
         t = k * dt
-        Y = measure()
-        if not use_obs:
-            P = Y
-            V = plant.wheel_velocity()
-        elif obs is None:
-            obs = _BatchObserver(cfg.observer, model, S.g['observer'], Y)
-            P, V = obs.P, obs.V
-        else:
-            P, V = obs.update(Y, plant.TM, dt)
+        observe()
         if not S.pose_truth:
             if not n_od:
                 od_t0 = k
@@ -1075,65 +756,27 @@ def _run_batch(S, progress):
                 AD = 0.0 * W_new
                 interval = 0.0
             WD, t_cmd, since = W_new, t, 0.0
-        # WheelReference.advance
+        # WheelReference.advance: η̇_d = WD + AD h, AD fed forward while inside the interval
         h = since if since < interval else interval
-        if h:
-            Wd = np.multiply(AD, h, out=WDH)
-            Wd += WD
-        else:
-            Wd = WD
         since += dt
-        Ad = AD if since < interval else None
-        if ED is None:
-            ED = P.copy()
-        else:
-            ED += np.multiply(Wd, dt, out=TMP)
-            ED -= P
-            np.maximum(ED, -max_lead, out=ED)
-            np.minimum(ED, max_lead, out=ED)
-            ED += P
-        # the torque law (ComputedTorque.torque / PIBaseline.torque), into the block buffers
+        # the torque law (ComputedTorque.torque / PIBaseline.torque), into the block buffers,
+        # and the plant step
         RAW, TAU = bufs['raw'][j], bufs['tau'][j]
-        if law == 'pi':
-            Dv = Wd - V
-            np.add(pi_kp * Dv, pi_ki * integ, out=RAW)
-            np.clip(RAW, -lim, lim, out=TAU)
-            integ = integ + np.where((RAW != TAU) & (RAW * Dv > 0.0), 0.0, 1.0) * Dv * dt
-        else:
-            Ep = np.subtract(ED, P, out=EP)               # e = η_d − η   (3.7)
-            DE = np.subtract(Wd, V, out=DEB)              # ė             (3.8)
-            if law == 'pd':
-                U = np.multiply(DE, kd, out=UB)           # (3.15)
-                U += np.multiply(Ep, kp, out=TMP)
-            else:
-                Sg = np.multiply(Ep, lam, out=SG)         # sat(s/ε), s = ė + λe (3.22)
-                Sg += DE
-                Sg *= inv_eps
-                np.maximum(Sg, -1.0, out=Sg)
-                np.minimum(Sg, 1.0, out=Sg)
-                U = np.multiply(Sg, k1, out=UB)           # (3.27)-(3.29), ERRATA 3
-                U += np.multiply(DE, lam, out=TMP)
-            if Ad is not None:
-                U += Ad
-            model.torque(U, V, RAW)
-            np.maximum(RAW, -lim, out=TAU)
-            np.minimum(TAU, lim, out=TAU)
+        plant.step(law, k == 0, since < interval, h, dt, OB, WD, AD, ED, G, integ, MOD, half_b,
+                   RAW, TAU)
         if use_obs:
             bufs['vel'][j] = V
         if nrec:
-            bufs['wd'][j] = Wd[:, :nrec]
+            bufs['wd'][j] = (WD + AD * h if h else WD)[:, :nrec]
             bufs['errs'][j] = errs[:, :nrec]
             bufs['odom'][j] = [p[:nrec] for p in opose]
         if rls is not None and rls.update_stacked(dt, Y, V, TAU) and cfg.adaptive:
             th = rls.theta
-            model = _Stacked(th[:, 0], th[:, 1], th[:, 2], nom.b, nom.r, nom.L, B)
-            if obs is not None:
-                obs.model = model
+            MOD = model_rows(th[:, 0], th[:, 1], th[:, 2])
         if nrec and rls is not None and k % S.rec_every == 0:
             for key, v in zip(('theta1', 'theta2', 'theta3', 'load_mass', 'cg_offset'),
                               rls.estimate()):
                 rec[key].append(np.array(v[:nrec]))
-        plant.step(TAU, dt)
         j += 1
         if progress is not None and (k & 255) == 0:
             now = time.perf_counter()

@@ -1,0 +1,395 @@
+"""
+One control step of a batch of walkers as one compiled loop over the walkers (numba).
+
+The batch engine of :mod:`.sim` keeps the right/left wheel pair stacked in (2, B) arrays.
+Written as numpy array operations, a step is ~100 calls of a microsecond each that each
+pass over the whole batch; here the same equations, in the same order, run walker by walker
+in one loop that numba compiles (``iwalker bench``: README, Performance). The formulas are
+those of :mod:`.observers`, :mod:`.control` and :class:`.plant.Plant`, in the modal
+coordinates S = R + L, D = R − L where M̄ is diagonal (m_S = θ1 + θ2, m_D = θ1 − θ2).
+
+``available()`` says whether numba is installed; without it a batch runs walker by walker
+(``SimConfig.engine = 'loop'``), which gives the same results.
+"""
+import math
+
+import numpy as np
+
+from . import rls
+
+try:                                   # pragma: no cover - which branch depends on the install
+    import numba
+except ImportError:                    # pragma: no cover
+    numba = None
+
+
+def _njit(f):
+    """Compile f with numba (cached on disk), or keep it as it is without numba."""
+    return f if numba is None else numba.njit(cache=True, nogil=True)(f)
+
+
+# the identifier's scalar maths (one home, rls.py), for the compiled batch loop below
+_least_squares, _project, _regressors = (
+    _njit(f) for f in (rls.least_squares, rls.project, rls.regressors))
+
+OBSERVERS = {'none': 0, 'hgo': 1, 'smo': 2, 'differentiator': 3}
+LAWS = {'pd': 0, 'smc': 1, 'pi': 2}
+
+# the model coefficients (rows of MODEL) and the controller gains (GAINS)
+M_IM, M_BIM, M_NIM, M_MH, M_NH = range(5)
+N_GAINS = 9
+
+
+def available():
+    return numba is not None
+
+
+def model_rows(t1, t2, t3, b, r, L, B):
+    """
+    Return the (5, 2, B) coefficients of the nominal/identified model M̄, C̄.
+
+    (ReducedModel in the modal coordinates.)
+
+    accel: η̈ = ½ M̄⁻¹ (τ − C̄ η̇) in (S, D); torque: ½ (M̄ u + C̄ η̇) in (S, D); with
+    C̄ η̇ = (b S − c D², b D + c D S), c = θ3 r / 2L.
+    """
+    mS, mD = t1 + t2, t1 - t2
+    c = t3 * r / (2.0 * L)
+    out = np.empty((5, 2, B))
+    for k, (S, D) in ((M_IM, (0.5 / mS, 0.5 / mD)), (M_NIM, (0.5 * c / mS, -0.5 * c / mD)),
+                      (M_MH, (0.5 * mS, 0.5 * mD)), (M_NH, (-0.5 * c, 0.5 * c))):
+        out[k, 0], out[k, 1] = S, D       # a row each (scalars or (B,) arrays)
+    out[M_BIM] = out[M_IM] * b
+    return out
+
+
+def gains(kp=0.0, kd=0.0, lam=0.0, k1=0.0, inv_eps=0.0, lim=0.0, max_lead=0.0,
+          pi_kp=0.0, pi_ki=0.0):
+    """Return the controller gains as the float array :func:`drive` takes."""
+    return np.array([kp, kd, lam, k1, inv_eps, lim, max_lead, pi_kp, pi_ki], dtype=float)
+
+
+def observer_gains(kind, g, dt):
+    """(hgo: l1, l2 | smo: a1, a2, k1, k2, boundary | differentiator: a) as a float array."""
+    if kind == 'hgo':
+        e = g['hgo_epsilon']
+        return np.array([g['hgo_a1'] / e, g['hgo_a2'] / e ** 2, 0.0, 0.0, 0.0])
+    if kind == 'smo':
+        return np.array([g['smo_a1'], g['smo_a2'], g['smo_k1'], g['smo_k2'],
+                         g['smo_boundary']])
+    if kind == 'differentiator':
+        wc = 2.0 * math.pi * g['differentiator_cutoff_hz']
+        return np.array([1.0 - math.exp(-wc * dt), 0.0, 0.0, 0.0, 0.0])
+    return np.zeros(5)
+
+
+@_njit
+def _accel(MOD, i, V0, V1, T0, T1):
+    """η̈ = M̄⁻¹ (τ − C̄ η̇) of walker i (ReducedModel.accel); T = (τ_R + τ_L, τ_R − τ_L)."""
+    m0, m1 = V0 + V1, V0 - V1
+    H0 = T0 * MOD[M_IM, 0, i] - m0 * MOD[M_BIM, 0, i] + (m1 * m1) * MOD[M_NIM, 0, i]
+    H1 = T1 * MOD[M_IM, 1, i] - m1 * MOD[M_BIM, 1, i] + (m1 * m0) * MOD[M_NIM, 1, i]
+    return H0 + H1, H0 - H1
+
+
+@_njit
+def _torque(MOD, half_b, i, U0, U1, V0, V1):
+    """M̄ U + C̄(V) V of walker i (ReducedModel.mass_times + coriolis)."""
+    m0, m1 = V0 + V1, V0 - V1
+    H0 = (U0 + U1) * MOD[M_MH, 0, i] + m0 * half_b + (m1 * m1) * MOD[M_NH, 0, i]
+    H1 = (U0 - U1) * MOD[M_MH, 1, i] + m1 * half_b + (m1 * m0) * MOD[M_NH, 1, i]
+    return H0 + H1, H0 - H1
+
+
+@_njit
+def _f(S, D, A0, A1, PL, i):
+    """(Ṡ, Ḋ) of the plant (2.10): A − β (S, D) + G (D², D S)."""
+    return ((D * D) * PL[2, 0, i] - PL[1, 0, i] * S + A0,
+            (D * S) * PL[2, 1, i] - PL[1, 1, i] * D + A1)
+
+
+@_njit
+def observe(obs, obs_init, has_noise, q, noise, Y, OB, og, MOD, dt, E, TM, PX):
+    """
+    Measure and observe B walkers.
+
+    Y = floor(E/q) q (+ the noise row; Encoder.measure), then
+    the observer ``obs`` (OBSERVERS) with state OB = (P, V, X) and gains ``og`` (obs_init:
+    start at Y, at rest), from the wheel angles E, the last torque TM = (τ_R + τ_L, τ_R − τ_L)
+    and, for 'none', the plant state PX = (S, D).
+    """
+    B = Y.shape[1]
+    for i in range(B):
+        # the encoder (Encoder.measure)
+        y0, y1 = E[0, i], E[1, i]
+        if q != 0.0:
+            y0 = math.floor(y0 / q) * q
+            y1 = math.floor(y1 / q) * q
+        if has_noise:
+            y0 = y0 + noise[0, i]
+            y1 = y1 + noise[1, i]
+        Y[0, i], Y[1, i] = y0, y1
+        # the observer (observers.py; the batch form of sim._BatchObserver)
+        if obs == 0:
+            P0, P1 = y0, y1
+            V0 = 0.5 * PX[0, i] + 0.5 * PX[1, i]          # the true wheel velocities
+            V1 = 0.5 * PX[0, i] - 0.5 * PX[1, i]
+        elif obs_init:
+            P0, P1, V0, V1 = y0, y1, 0.0, 0.0
+            OB[2, 0, i] = 0.0
+            OB[2, 1, i] = 0.0
+        else:
+            P0, P1, V0, V1 = OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i]
+            X0, X1 = OB[2, 0, i], OB[2, 1, i]
+            if obs == 1:                                    # HGO (4.4)
+                A0, A1 = _accel(MOD, i, V0, V1, TM[0, i], TM[1, i])
+                P0 = P0 + (V0 - X0 * og[0]) * dt
+                P1 = P1 + (V1 - X1 * og[0]) * dt
+                V0 = V0 + (X0 * -og[1] + A0) * dt
+                V1 = V1 + (X1 * -og[1] + A1) * dt
+            elif obs == 2:                                  # SMO (4.1), ERRATA 2
+                if og[4] <= 0.0:
+                    s0 = (X0 > 0.0) - (X0 < 0.0) + 0.0          # np.sign
+                    s1 = (X1 > 0.0) - (X1 < 0.0) + 0.0
+                else:
+                    s0 = min(max(X0 / og[4], -1.0), 1.0)
+                    s1 = min(max(X1 / og[4], -1.0), 1.0)
+                A0, A1 = _accel(MOD, i, V0, V1, TM[0, i], TM[1, i])
+                dP0 = ((X0 * -og[0] + V0) - s0 * og[2]) * dt
+                dP1 = ((X1 * -og[0] + V1) - s1 * og[2]) * dt
+                dV0 = ((X0 * -og[1] + A0) - og[3] * s0) * dt
+                dV1 = ((X1 * -og[1] + A1) - og[3] * s1) * dt
+                P0, P1, V0, V1 = P0 + dP0, P1 + dP1, V0 + dV0, V1 + dV1
+            else:                                           # first-order differentiator
+                V0 = V0 + og[0] * ((y0 - P0) / dt - V0)
+                V1 = V1 + og[0] * ((y1 - P1) / dt - V1)
+                P0, P1 = y0, y1
+            OB[2, 0, i] = P0 - y0
+            OB[2, 1, i] = P1 - y1
+        OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i] = P0, P1, V0, V1
+
+
+@_njit
+def drive(law, ed_init, use_ad, h, dt, OB, WD, AD, ED, G, INTEG, MOD, half_b, RAW, TAU, PL,
+          PX, PHI, E, TM, st, sums, w):
+    """
+    Run the torque law and one plant step of B walkers, at the observed OB = (P, V, X).
+
+    The wheel reference η̇_d = WD + AD h (WheelReference.advance; use_ad: its derivative AD
+    feeds forward), η_d (ED, at most max_lead ahead; ed_init: start at P), the law ``law``
+    (LAWS, gains G; INTEG the PI integrator) into RAW and the saturated TAU; then RK4 of the
+    plant (2.10) in (S, D) (Plant.step): state PX, wheel angle sum/difference PHI, wheel
+    angles E, applied torque TM; the stage states into st and their RK4 sums into sums
+    (weights w) for the pose, which sim._BatchPlant.poses integrates afterwards.
+    """
+    B = PX.shape[1]
+    kp, kd, lam, k1, inv_eps, lim, max_lead, pi_kp, pi_ki = (G[0], G[1], G[2], G[3], G[4],
+                                                             G[5], G[6], G[7], G[8])
+    h2 = 0.5 * dt
+    for i in range(B):
+        P0, P1, V0, V1 = OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i]
+        # the wheel reference (WheelReference.advance) and η_d, at most max_lead ahead
+        wd0, wd1 = WD[0, i], WD[1, i]
+        if h != 0.0:
+            wd0 = AD[0, i] * h + wd0
+            wd1 = AD[1, i] * h + wd1
+        if ed_init:
+            e0, e1 = P0, P1
+        else:
+            e0 = min(max(ED[0, i] + wd0 * dt - P0, -max_lead), max_lead) + P0
+            e1 = min(max(ED[1, i] + wd1 * dt - P1, -max_lead), max_lead) + P1
+        ED[0, i], ED[1, i] = e0, e1
+        # the torque law (ComputedTorque.torque / PIBaseline.torque)
+        if law == 2:
+            d0, d1 = wd0 - V0, wd1 - V1
+            r0 = pi_kp * d0 + pi_ki * INTEG[0, i]
+            r1 = pi_kp * d1 + pi_ki * INTEG[1, i]
+            u0 = min(max(r0, -lim), lim)
+            u1 = min(max(r1, -lim), lim)
+            if not (r0 != u0 and r0 * d0 > 0.0):           # anti-windup
+                INTEG[0, i] = INTEG[0, i] + d0 * dt
+            if not (r1 != u1 and r1 * d1 > 0.0):
+                INTEG[1, i] = INTEG[1, i] + d1 * dt
+        else:
+            ep0, ep1 = e0 - P0, e1 - P1                     # e = η_d − η   (3.7)
+            de0, de1 = wd0 - V0, wd1 - V1                   # ė             (3.8)
+            if law == 0:
+                U0 = de0 * kd + ep0 * kp                    # (3.15)
+                U1 = de1 * kd + ep1 * kp
+            else:
+                s0 = min(max((ep0 * lam + de0) * inv_eps, -1.0), 1.0)   # sat(s/ε) (3.22)
+                s1 = min(max((ep1 * lam + de1) * inv_eps, -1.0), 1.0)
+                U0 = s0 * k1 + de0 * lam                    # (3.27)-(3.29), ERRATA 3
+                U1 = s1 * k1 + de1 * lam
+            if use_ad:
+                U0 = U0 + AD[0, i]
+                U1 = U1 + AD[1, i]
+            r0, r1 = _torque(MOD, half_b, i, U0, U1, V0, V1)
+            u0 = min(max(r0, -lim), lim)
+            u1 = min(max(r1, -lim), lim)
+        RAW[0, i], RAW[1, i], TAU[0, i], TAU[1, i] = r0, r1, u0, u1
+        # the plant: RK4 of (2.10) in (S, D) (Plant.step; the pose follows in sim._BatchPlant)
+        T0, T1 = u0 + u1, u0 - u1
+        TM[0, i], TM[1, i] = T0, T1
+        A0, A1 = T0 * PL[0, 0, i], T1 * PL[0, 1, i]
+        S, D = PX[0, i], PX[1, i]
+        k10, k11 = _f(S, D, A0, A1, PL, i)
+        S2, D2 = k10 * h2 + S, k11 * h2 + D
+        k20, k21 = _f(S2, D2, A0, A1, PL, i)
+        S3, D3 = k20 * h2 + S, k21 * h2 + D
+        k30, k31 = _f(S3, D3, A0, A1, PL, i)
+        S4, D4 = k30 * dt + S, k31 * dt + D
+        k40, k41 = _f(S4, D4, A0, A1, PL, i)
+        st[0, 0, i], st[0, 1, i], st[1, 0, i], st[1, 1, i] = S, D, S2, D2
+        st[2, 0, i], st[2, 1, i], st[3, 0, i], st[3, 1, i] = S3, D3, S4, D4
+        dS = w[0] * S + w[1] * S2 + w[2] * S3 + w[3] * S4        # ΔΦ = (h/6) Σ b_i X_i
+        dD = w[0] * D + w[1] * D2 + w[2] * D3 + w[3] * D4
+        sums[0, i], sums[1, i] = dS, dD
+        F0 = PHI[0, i] + dS
+        F1 = PHI[1, i] + dD
+        PHI[0, i], PHI[1, i] = F0, F1
+        PX[0, i] = S + (w[0] * k10 + w[1] * k20 + w[2] * k30 + w[3] * k40)
+        PX[1, i] = D + (w[0] * k11 + w[1] * k21 + w[2] * k31 + w[3] * k41)
+        E[0, i] = (F0 + F1) * 0.5                           # (θ_R, θ_L)
+        E[1, i] = (F0 - F1) * 0.5
+
+
+@_njit
+def cos_sin_small(phi, m):
+    """
+    (cos φ, sin φ) by their series, for |φ| <= m: exact to rounding up to m = 0.1 rad.
+
+    The series is cut where its next term is below 1e-16 for |φ| = m; a third of the cost of
+    cos and sin. Larger m go to math.cos and math.sin.
+    """
+    if m > 0.1:
+        return math.cos(phi), math.sin(phi)
+    p2 = phi * phi
+    if m <= 0.0065:                 # next terms φ⁶/720, φ⁷/5040 below 1e-16 (relative)
+        c = p2 * (1.0 / 24.0)
+        sn = p2 * (1.0 / 120.0)
+    elif m <= 0.037:                # φ⁸/40320, φ⁹/362880
+        c = (p2 * (-1.0 / 720.0) + 1.0 / 24.0) * p2
+        sn = (p2 * (-1.0 / 5040.0) + 1.0 / 120.0) * p2
+    else:
+        c = ((p2 * (1.0 / 40320.0) - 1.0 / 720.0) * p2 + 1.0 / 24.0) * p2
+        sn = ((p2 * (1.0 / 362880.0) - 1.0 / 5040.0) * p2 + 1.0 / 120.0) * p2
+    return (c - 0.5) * p2 + 1.0, ((sn - 1.0 / 6.0) * p2 + 1.0) * phi
+
+
+@_njit
+def poses(st, sums, n, x0, y0, a0, cw, hr, dt, hi, xs, ys, al):
+    """
+    Integrate the plant's pose over n buffered steps into xs, ys, al (n + 1, B).
+
+    (sim._BatchPlant.poses.)
+
+    RK4 for ṗ = (v cos α, v sin α, ω), v = (r/2) S, ω = c_w D, at the RK4 stage states st
+    (step, stage, (S, D), walker) with their sums ``sums`` (h/6) Σ b_i X_i: α advances by
+    c_w ΔΦ_D and the stage headings α_n + δ_i (δ = 0, h/2 ω_1, h/2 ω_2, h ω_3) enter through
+    cos(α_n + δ) = cos α_n (1 − δ²/2) − sin α_n (δ − δ³/6) (+ the δ⁴, δ⁵ terms if ``hi``),
+    exact to rounding for the |δ| < 2e-3 rad of a 1 kHz loop; cos α_n, sin α_n are the
+    block's first heading rotated by the small angle α_n − α_0.
+    """
+    B = x0.shape[0]
+    h2, h6 = 0.5 * dt, dt / 6.0
+    for b in range(B):
+        a = a0[b]
+        al[0, b] = a
+        acc, m = 0.0, 0.0
+        for k in range(n):
+            acc = acc + sums[k, 1, b]
+            al[k + 1, b] = acc * cw + a
+            if k + 1 < n:
+                m = max(m, abs(al[k + 1, b] - a))
+        c0, s0 = math.cos(a), math.sin(a)
+        x, y = 0.0, 0.0
+        xs[0, b], ys[0, b] = x0[b], y0[b]
+        for k in range(n):
+            im, r2 = 0.0, 0.0
+            for i in range(1, 4):
+                wgt, hh = (2.0, h2) if i < 3 else (1.0, dt)
+                dw = st[k, i - 1, 1, b] * (wgt * hh * cw)           # b δ
+                u = st[k, i, 0, b] * dw                             # b S δ
+                t = u * dw                                          # b² S δ²
+                im = im + u
+                r2 = r2 + t * (0.5 / wgt)                           # Σ b S δ²/2
+                t = t * dw                                          # b³ S δ³
+                if hi:
+                    t = t * (1.0 - dw * dw * (1.0 / (20.0 * wgt * wgt)))
+                    r2 = r2 - u * dw * dw * dw * (1.0 / (24.0 * wgt ** 3))
+                im = im - t * (1.0 / (6.0 * wgt * wgt))             # Σ b S (δ − δ³/6)
+            cphi, sphi = cos_sin_small(al[k, b] - a, m)
+            ca = cphi * c0 - sphi * s0
+            sa = sphi * c0 + cphi * s0
+            r2 = r2 * -h6 + sums[k, 0, b]                           # (h/6) Σ b S cos δ
+            im = im * h6                                            # (h/6) Σ b S sin δ
+            x = x + (ca * r2 - sa * im)
+            y = y + (sa * r2 + ca * im)
+            xs[k + 1, b] = x * hr + x0[b]
+            ys[k + 1, b] = y * hr + y0[b]
+
+
+@_njit
+def dead_reckoning(P, S0, D0, x, y, alpha, cw, hr):
+    """
+    odometry.DeadReckoning (2.3) over n samples P (n, 2, B) of the wheel angles (R, L).
+
+    In the wheel-angle sum S and difference D the dead reckoning telescopes: after each
+    sample α = α_0 + c_w (D − D_0) and the increment is (r/2) ΔS at the mid-heading
+    α_0 + c_w ((D_k−1 + D_k)/2 − D_0). Updates S0, D0, x, y, alpha (B,) in place.
+    """
+    n, B = P.shape[0], P.shape[2]
+    for b in range(B):
+        Sp, Dp, d0 = S0[b], D0[b], D0[b]
+        m = 0.0
+        for k in range(n):                 # the largest |φ| of the block, for the series
+            Dk = P[k, 0, b] - P[k, 1, b]
+            m = max(m, abs((Dk + Dp) * (0.5 * cw) - cw * d0))
+            Dp = Dk
+        Dp = d0
+        sc, ss = 0.0, 0.0
+        for k in range(n):
+            Sk, Dk = P[k, 0, b] + P[k, 1, b], P[k, 0, b] - P[k, 1, b]
+            c, s = cos_sin_small((Dk + Dp) * (0.5 * cw) - cw * d0, m)
+            sc = sc + (Sk - Sp) * c        # Σ Δs cos φ, Σ Δs sin φ
+            ss = ss + (Sk - Sp) * s
+            Sp, Dp = Sk, Dk
+        ca, sa = math.cos(alpha[b]), math.sin(alpha[b])
+        x[b] = x[b] + hr * (ca * sc - sa * ss)
+        y[b] = y[b] + hr * (sa * sc + ca * ss)
+        alpha[b] = alpha[b] + cw * (Dp - d0)
+        S0[b], D0[b] = Sp, Dp
+
+
+@_njit
+def rls_update(F, TH, PB, EX, lam, b, alpha, threshold, forget, p_max, m_lo, m_hi, d_hi, r,
+               wheel_mass, wheel_inertia, half_track):
+    """
+    Run the least-squares step of a batch RLS identifier (:class:`.rls.RLSIdentifier`).
+
+    For each walker the regressors from the filter state F (stage, signal, walker), its
+    excitation into EX and, above ``threshold``, :func:`.rls.least_squares` and
+    :func:`.rls.project` on θ̂ (3, B) and P (3, 3, B) in place. Returns how many updated.
+    """
+    n = 0
+    for i in range(F.shape[2]):
+        acc_r, acc_l, f_ar, f_al, z_r, z_l = _regressors(
+            F[0, 0, i], F[1, 0, i], F[2, 0, i], F[0, 1, i], F[1, 1, i], F[2, 1, i],
+            F[2, 2, i], F[2, 3, i], F[2, 4, i], F[2, 5, i], lam, b)
+        ex = (acc_r * acc_r + acc_l * acc_l + f_ar * f_ar) + (acc_l * acc_l + acc_r * acc_r
+                                                              + f_al * f_al)
+        EX[i] = ex
+        if not ex > threshold:
+            continue
+        t0, t1, t2, p00, p01, p02, p11, p12, p22 = _least_squares(
+            TH[0, i], TH[1, i], TH[2, i], PB[0, 0, i], PB[0, 1, i], PB[0, 2, i], PB[1, 1, i],
+            PB[1, 2, i], PB[2, 2, i], acc_r, acc_l, f_ar, f_al, z_r, z_l, alpha, forget,
+            p_max)
+        TH[0, i], TH[1, i], TH[2, i] = _project(t0, t1, t2, m_lo, m_hi, d_hi, r, wheel_mass,
+                                                wheel_inertia, half_track)
+        PB[0, 0, i], PB[1, 1, i], PB[2, 2, i] = p00, p11, p22
+        PB[0, 1, i], PB[0, 2, i], PB[1, 2, i] = p01, p02, p12
+        PB[1, 0, i], PB[2, 0, i], PB[2, 1, i] = p01, p02, p12
+        n += 1
+    return n
