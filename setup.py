@@ -33,6 +33,9 @@ setup(
         # ROS 2 Jazzy from PyPI wheels; on a ROS install these come from apt instead.
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
         'plot': ['matplotlib'],
+        # the batch engine's compiled loops (iwalker sim --batch, iwalker bench); without it
+        # a batch runs walker by walker, with the same results
+        'sim': ['numba'],
         'test': [
             'pytest', 'flake8', 'pydocstyle', 'pep8-naming', 'flake8-quotes',
             'rosbags', 'mcap-ros2-support', 'colcon-common-extensions', 'matplotlib',

@@ -621,6 +621,13 @@ def measure_core(duration, batch, batch_duration=2.0, workers=None):
            'batch_size': batch}
     loads = [26.0 + 30.0 * i / max(1, batch - 1) for i in range(batch)]
     workers = os.cpu_count() or 1 if workers is None else workers
+    # the batch engine's loops are compiled once per computer (numba, cached on disk) and
+    # loaded once per process: that is set-up, timed apart from the throughput
+    t0 = time.perf_counter()
+    sim.simulate(sim.SimConfig(duration=0.1, load_mass=[36.0] * 2, seed=[1, 2],
+                               engine='vector', **base))
+    out['batch_setup_time_s'] = time.perf_counter() - t0
+    out['batch_compiled'] = sim.compiled()
     for label, n in (('batch', 1), ('batch_parallel', workers)):
         if label == 'batch_parallel' and (n < 2 or batch < 2):
             continue
@@ -822,7 +829,10 @@ def format_table(res):
                   f"({_num(core['batch_walker_seconds_per_cpu_second'])} per CPU second)"
                   + (f"; {core['batch_parallel_walker_seconds_per_s']:.0f} on "
                      f"{core['batch_parallel_workers']} worker processes"
-                     if 'batch_parallel_workers' in core else '')]
+                     if 'batch_parallel_workers' in core else ''),
+                  'batch engine: ' + ('compiled loops (numba)' if core['batch_compiled']
+                                      else 'no numba: walker by walker')
+                  + f", set-up {core['batch_setup_time_s']:.2f} s (not timed above)"]
     if res.get('profiles'):
         lines.append(format_profiles(res['profiles']))
     for err in res.get('errors', []):

@@ -6,7 +6,7 @@ import pytest
 
 from iwalker_ros.core.metrics import KEYS
 from iwalker_ros.core.params import ParameterError
-from iwalker_ros.core.sim import SimConfig, simulate, thesis_cg, throughput
+from iwalker_ros.core.sim import SimConfig, simulate, thesis_cg
 
 CASES = [
     dict(controller='smc'),
@@ -72,6 +72,39 @@ def test_workers_split_a_batch_without_changing_it():
     np.testing.assert_array_equal(one.traces['x'], two.traces['x'])
 
 
+NO_NUMBA = """
+import json, sys
+sys.modules['numba'] = None                 # as on a computer without numba
+from iwalker_ros.core import fused
+from iwalker_ros.core.sim import SimConfig, simulate
+cfg = dict(load_mass=[26.0, 46.0], seed=[3, 4], controller='smc', observer='hgo', noise=0.02,
+           adaptive=True, duration=2.0, transient=0.5, record_every=0)
+out = {'compiled': fused.available()}
+for engine in ('vector', 'loop'):
+    out[engine] = simulate(SimConfig(engine=engine, **cfg)).metrics
+print(json.dumps(out))
+"""
+
+
+def test_the_batch_engine_is_compiled_here():
+    from iwalker_ros.core import fused
+    assert fused.available(), 'numba is missing: make setup installs it (setup.py extra "sim")'
+
+
+def test_without_numba_the_vector_engine_runs_in_python_with_the_same_results():
+    import json
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, '-c', NO_NUMBA], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res['compiled'] is False
+    for key in ('rms_position_error_m', 'max_abs_torque_nm', 'identified_load_mass_kg'):
+        np.testing.assert_allclose(res['vector'][key], res['loop'][key], rtol=1e-6,
+                                   err_msg=key)
+
+
 def test_metrics_object_has_the_design_keys():
     r = simulate(SimConfig(observer='smo', noise=0.02, adaptive=True, duration=25.0,
                            record_every=0))
@@ -123,10 +156,3 @@ def test_invalid_settings_are_refused_with_a_message_naming_them(kw, name):
     with pytest.raises(ParameterError) as err:
         simulate(SimConfig(**{'duration': 1.0, **kw}))
     assert name in str(err.value)
-
-
-def test_throughput_reports_one_walker_and_batch_speed():
-    out = throughput(duration=2.0, batch=20, batch_duration=1.0)
-    assert out['one_walker_real_time_factor'] > 1.0
-    assert out['batch_walker_seconds_per_second'] > 1.0
-    assert out['batch_walkers'] == 20 and out['rate_hz'] == 1000.0

@@ -23,9 +23,11 @@ except ImportError:                    # pragma: no cover
     numba = None
 
 
-def _njit(f):
+def _njit(f=None, **kw):
     """Compile f with numba (cached on disk), or keep it as it is without numba."""
-    return f if numba is None else numba.njit(cache=True, nogil=True)(f)
+    if f is None:
+        return lambda g: _njit(g, **kw)
+    return f if numba is None else numba.njit(cache=True, nogil=True, **kw)(f)
 
 
 # the identifier's scalar maths (one home, rls.py), for the compiled batch loop below
@@ -84,174 +86,211 @@ def observer_gains(kind, g, dt):
 
 
 @_njit
-def _accel(MOD, i, V0, V1, T0, T1):
-    """η̈ = M̄⁻¹ (τ − C̄ η̇) of walker i (ReducedModel.accel); T = (τ_R + τ_L, τ_R − τ_L)."""
+def _accel(im0, im1, bim0, bim1, nim0, nim1, V0, V1, T0, T1):
+    """η̈ = M̄⁻¹ (τ − C̄ η̇) (ReducedModel.accel) from the MODEL rows; T = (τ_R ± τ_L)."""
     m0, m1 = V0 + V1, V0 - V1
-    H0 = T0 * MOD[M_IM, 0, i] - m0 * MOD[M_BIM, 0, i] + (m1 * m1) * MOD[M_NIM, 0, i]
-    H1 = T1 * MOD[M_IM, 1, i] - m1 * MOD[M_BIM, 1, i] + (m1 * m0) * MOD[M_NIM, 1, i]
+    H0 = T0 * im0 - m0 * bim0 + (m1 * m1) * nim0
+    H1 = T1 * im1 - m1 * bim1 + (m1 * m0) * nim1
     return H0 + H1, H0 - H1
 
 
 @_njit
-def _torque(MOD, half_b, i, U0, U1, V0, V1):
-    """M̄ U + C̄(V) V of walker i (ReducedModel.mass_times + coriolis)."""
+def _torque(mh0, mh1, nh0, nh1, half_b, U0, U1, V0, V1):
+    """M̄ U + C̄(V) V (ReducedModel.mass_times + coriolis) from the MODEL rows."""
     m0, m1 = V0 + V1, V0 - V1
-    H0 = (U0 + U1) * MOD[M_MH, 0, i] + m0 * half_b + (m1 * m1) * MOD[M_NH, 0, i]
-    H1 = (U0 - U1) * MOD[M_MH, 1, i] + m1 * half_b + (m1 * m0) * MOD[M_NH, 1, i]
+    H0 = (U0 + U1) * mh0 + m0 * half_b + (m1 * m1) * nh0
+    H1 = (U0 - U1) * mh1 + m1 * half_b + (m1 * m0) * nh1
     return H0 + H1, H0 - H1
 
 
 @_njit
-def _f(S, D, A0, A1, PL, i):
+def _f(S, D, A0, A1, b0, b1, g0, g1):
     """(Ṡ, Ḋ) of the plant (2.10): A − β (S, D) + G (D², D S)."""
-    return ((D * D) * PL[2, 0, i] - PL[1, 0, i] * S + A0,
-            (D * S) * PL[2, 1, i] - PL[1, 1, i] * D + A1)
+    return (D * D) * g0 - b0 * S + A0, (D * S) * g1 - b1 * D + A1
 
 
 @_njit
-def observe(obs, obs_init, has_noise, q, noise, Y, OB, og, MOD, dt, E, TM, PX):
+def run(n, k0, skip_first, drive, obs_init, obs, law, has_noise, q, noise, i_noise, Y, OB, og, MOD,
+        half_b, dt, SC, WD, AD, ED, G, INTEG, PL, PX, PHI, E, TM, RAW, TAU, VEL, WDB, j0, st,
+        sums, w, OD, i_od, PEND, i_pend, RS):
     """
-    Measure and observe B walkers.
+    Run up to n control steps k0, k0 + 1, ... of B walkers without leaving the loop.
 
-    Y = floor(E/q) q (+ the noise row; Encoder.measure), then
-    the observer ``obs`` (OBSERVERS) with state OB = (P, V, X) and gains ``og`` (obs_init:
-    start at Y, at rest), from the wheel angles E, the last torque TM = (τ_R + τ_L, τ_R − τ_L)
-    and, for 'none', the plant state PX = (S, D).
+    Each step: measure (Encoder.measure: Y = floor(E/q) q + the noise row) and observe
+    (observer ``obs`` of OBSERVERS with state OB = (P, V, X) and gains ``og``, from the wheel
+    angles E, the last torque TM = (τ_R + τ_L, τ_R − τ_L) and, for 'none', the plant state
+    PX = (S, D); ``obs_init``: the first step starts the observer at Y, at rest), but not the
+    first step if ``skip_first`` (it is observed); the angles into
+    the odometry buffer OD (rows from i_od, if OD has rows). Then, if ``drive``: the wheel
+    reference η̇_d = WD + AD h (WheelReference.advance, its phase SC = (since, interval)),
+    η_d (ED, at most max_lead ahead; from P at step 0), the torque law ``law`` (LAWS, gains
+    G; INTEG the PI integrator) into the rows j0, j0 + 1, ... of RAW and the saturated TAU,
+    VEL (the velocity estimates, if it has rows), WDB (η̇_d of its first walkers); RK4 of
+    the plant (2.10) in (S, D) (Plant.step: PX, the wheel angle sum/difference PHI, the
+    angles E, TM) with the stage states into st and their RK4 sums (weights w) into sums for
+    the pose (sim._BatchPlant.poses); and the identifier's sample (η, η̇, τ) into PEND (rows
+    from i_pend, if it has rows), whose clock RS = (time, t_since, update_period, warmup,
+    elapsed) (RLSIdentifier._tick) stops the steps after one that is due a least-squares
+    update. Returns the number of steps run and whether that update is due.
     """
-    B = Y.shape[1]
-    for i in range(B):
-        # the encoder (Encoder.measure)
-        y0, y1 = E[0, i], E[1, i]
-        if q != 0.0:
-            y0 = math.floor(y0 / q) * q
-            y1 = math.floor(y1 / q) * q
-        if has_noise:
-            y0 = y0 + noise[0, i]
-            y1 = y1 + noise[1, i]
-        Y[0, i], Y[1, i] = y0, y1
-        # the observer (observers.py; the batch form of sim._BatchObserver)
-        if obs == 0:
-            P0, P1 = y0, y1
-            V0 = 0.5 * PX[0, i] + 0.5 * PX[1, i]          # the true wheel velocities
-            V1 = 0.5 * PX[0, i] - 0.5 * PX[1, i]
-        elif obs_init:
-            P0, P1, V0, V1 = y0, y1, 0.0, 0.0
-            OB[2, 0, i] = 0.0
-            OB[2, 1, i] = 0.0
-        else:
-            P0, P1, V0, V1 = OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i]
-            X0, X1 = OB[2, 0, i], OB[2, 1, i]
-            if obs == 1:                                    # HGO (4.4)
-                A0, A1 = _accel(MOD, i, V0, V1, TM[0, i], TM[1, i])
-                P0 = P0 + (V0 - X0 * og[0]) * dt
-                P1 = P1 + (V1 - X1 * og[0]) * dt
-                V0 = V0 + (X0 * -og[1] + A0) * dt
-                V1 = V1 + (X1 * -og[1] + A1) * dt
-            elif obs == 2:                                  # SMO (4.1), ERRATA 2
-                if og[4] <= 0.0:
-                    s0 = (X0 > 0.0) - (X0 < 0.0) + 0.0          # np.sign
-                    s1 = (X1 > 0.0) - (X1 < 0.0) + 0.0
-                else:
-                    s0 = min(max(X0 / og[4], -1.0), 1.0)
-                    s1 = min(max(X1 / og[4], -1.0), 1.0)
-                A0, A1 = _accel(MOD, i, V0, V1, TM[0, i], TM[1, i])
-                dP0 = ((X0 * -og[0] + V0) - s0 * og[2]) * dt
-                dP1 = ((X1 * -og[0] + V1) - s1 * og[2]) * dt
-                dV0 = ((X0 * -og[1] + A0) - og[3] * s0) * dt
-                dV1 = ((X1 * -og[1] + A1) - og[3] * s1) * dt
-                P0, P1, V0, V1 = P0 + dP0, P1 + dP1, V0 + dV0, V1 + dV1
-            else:                                           # first-order differentiator
-                V0 = V0 + og[0] * ((y0 - P0) / dt - V0)
-                V1 = V1 + og[0] * ((y1 - P1) / dt - V1)
-                P0, P1 = y0, y1
-            OB[2, 0, i] = P0 - y0
-            OB[2, 1, i] = P1 - y1
-        OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i] = P0, P1, V0, V1
-
-
-@_njit
-def drive(law, ed_init, use_ad, h, dt, OB, WD, AD, ED, G, INTEG, MOD, half_b, RAW, TAU, PL,
-          PX, PHI, E, TM, st, sums, w):
-    """
-    Run the torque law and one plant step of B walkers, at the observed OB = (P, V, X).
-
-    The wheel reference η̇_d = WD + AD h (WheelReference.advance; use_ad: its derivative AD
-    feeds forward), η_d (ED, at most max_lead ahead; ed_init: start at P), the law ``law``
-    (LAWS, gains G; INTEG the PI integrator) into RAW and the saturated TAU; then RK4 of the
-    plant (2.10) in (S, D) (Plant.step): state PX, wheel angle sum/difference PHI, wheel
-    angles E, applied torque TM; the stage states into st and their RK4 sums into sums
-    (weights w) for the pose, which sim._BatchPlant.poses integrates afterwards.
-    """
-    B = PX.shape[1]
+    ks = np.empty(n)
+    ad = np.empty(n, np.bool_)
+    since, interval = SC[0], SC[1]
+    feed = drive and PEND.shape[0] > 0
+    m, due = n, False
+    for s in range(n):
+        ks[s] = since if since < interval else interval     # WheelReference.advance
+        since += dt
+        ad[s] = since < interval
+        if feed:
+            RS[0] += dt
+            RS[1] += dt
+            if not (RS[1] < RS[2] or RS[0] < RS[3]):
+                RS[4], RS[1] = RS[1], 0.0
+                m, due = s + 1, True
+                break
+    if drive:
+        SC[0] = since
     kp, kd, lam, k1, inv_eps, lim, max_lead, pi_kp, pi_ki = (G[0], G[1], G[2], G[3], G[4],
                                                              G[5], G[6], G[7], G[8])
     h2 = 0.5 * dt
-    for i in range(B):
-        P0, P1, V0, V1 = OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i]
-        # the wheel reference (WheelReference.advance) and η_d, at most max_lead ahead
-        wd0, wd1 = WD[0, i], WD[1, i]
-        if h != 0.0:
-            wd0 = AD[0, i] * h + wd0
-            wd1 = AD[1, i] * h + wd1
-        if ed_init:
-            e0, e1 = P0, P1
-        else:
-            e0 = min(max(ED[0, i] + wd0 * dt - P0, -max_lead), max_lead) + P0
-            e1 = min(max(ED[1, i] + wd1 * dt - P1, -max_lead), max_lead) + P1
-        ED[0, i], ED[1, i] = e0, e1
-        # the torque law (ComputedTorque.torque / PIBaseline.torque)
-        if law == 2:
-            d0, d1 = wd0 - V0, wd1 - V1
-            r0 = pi_kp * d0 + pi_ki * INTEG[0, i]
-            r1 = pi_kp * d1 + pi_ki * INTEG[1, i]
-            u0 = min(max(r0, -lim), lim)
-            u1 = min(max(r1, -lim), lim)
-            if not (r0 != u0 and r0 * d0 > 0.0):           # anti-windup
-                INTEG[0, i] = INTEG[0, i] + d0 * dt
-            if not (r1 != u1 and r1 * d1 > 0.0):
-                INTEG[1, i] = INTEG[1, i] + d1 * dt
-        else:
-            ep0, ep1 = e0 - P0, e1 - P1                     # e = η_d − η   (3.7)
-            de0, de1 = wd0 - V0, wd1 - V1                   # ė             (3.8)
-            if law == 0:
-                U0 = de0 * kd + ep0 * kp                    # (3.15)
-                U1 = de1 * kd + ep1 * kp
+    nw = WDB.shape[2]
+    has_od, has_vel = OD.shape[0] > 0, VEL.shape[0] > 0
+    for s in range(m):
+        j, r, o = j0 + s, i_noise + s - skip_first, i_od + s - skip_first
+        h = ks[s]
+        for i in range(PX.shape[1]):
+            if s > 0 or not skip_first:
+                # the encoder (Encoder.measure)
+                y0, y1 = E[0, i], E[1, i]
+                if q != 0.0:
+                    y0 = math.floor(y0 / q) * q
+                    y1 = math.floor(y1 / q) * q
+                if has_noise:
+                    y0 = y0 + noise[r, 0, i]
+                    y1 = y1 + noise[r, 1, i]
+                Y[0, i], Y[1, i] = y0, y1
+                # the observer (observers.py)
+                if obs == 0:
+                    P0, P1 = y0, y1
+                    V0 = 0.5 * PX[0, i] + 0.5 * PX[1, i]          # the true velocities
+                    V1 = 0.5 * PX[0, i] - 0.5 * PX[1, i]
+                elif obs_init and s == 0:
+                    P0, P1, V0, V1 = y0, y1, 0.0, 0.0
+                    OB[2, 0, i], OB[2, 1, i] = 0.0, 0.0
+                else:
+                    P0, P1, V0, V1 = OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i]
+                    X0, X1 = OB[2, 0, i], OB[2, 1, i]
+                    if obs == 1 or obs == 2:
+                        A0, A1 = _accel(MOD[M_IM, 0, i], MOD[M_IM, 1, i], MOD[M_BIM, 0, i],
+                                        MOD[M_BIM, 1, i], MOD[M_NIM, 0, i], MOD[M_NIM, 1, i],
+                                        V0, V1, TM[0, i], TM[1, i])
+                    if obs == 1:                                    # HGO (4.4)
+                        P0 = P0 + (V0 - X0 * og[0]) * dt
+                        P1 = P1 + (V1 - X1 * og[0]) * dt
+                        V0 = V0 + (X0 * -og[1] + A0) * dt
+                        V1 = V1 + (X1 * -og[1] + A1) * dt
+                    elif obs == 2:                                  # SMO (4.1), ERRATA 2
+                        if og[4] <= 0.0:
+                            s0 = (X0 > 0.0) - (X0 < 0.0) + 0.0      # np.sign
+                            s1 = (X1 > 0.0) - (X1 < 0.0) + 0.0
+                        else:
+                            s0 = min(max(X0 / og[4], -1.0), 1.0)
+                            s1 = min(max(X1 / og[4], -1.0), 1.0)
+                        dP0 = ((X0 * -og[0] + V0) - s0 * og[2]) * dt
+                        dP1 = ((X1 * -og[0] + V1) - s1 * og[2]) * dt
+                        dV0 = ((X0 * -og[1] + A0) - og[3] * s0) * dt
+                        dV1 = ((X1 * -og[1] + A1) - og[3] * s1) * dt
+                        P0, P1, V0, V1 = P0 + dP0, P1 + dP1, V0 + dV0, V1 + dV1
+                    else:                                           # first-order differentiator
+                        V0 = V0 + og[0] * ((y0 - P0) / dt - V0)
+                        V1 = V1 + og[0] * ((y1 - P1) / dt - V1)
+                        P0, P1 = y0, y1
+                    OB[2, 0, i] = P0 - y0
+                    OB[2, 1, i] = P1 - y1
+                OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i] = P0, P1, V0, V1
+                if has_od:
+                    OD[o, 0, i], OD[o, 1, i] = P0, P1
             else:
-                s0 = min(max((ep0 * lam + de0) * inv_eps, -1.0), 1.0)   # sat(s/ε) (3.22)
-                s1 = min(max((ep1 * lam + de1) * inv_eps, -1.0), 1.0)
-                U0 = s0 * k1 + de0 * lam                    # (3.27)-(3.29), ERRATA 3
-                U1 = s1 * k1 + de1 * lam
-            if use_ad:
-                U0 = U0 + AD[0, i]
-                U1 = U1 + AD[1, i]
-            r0, r1 = _torque(MOD, half_b, i, U0, U1, V0, V1)
-            u0 = min(max(r0, -lim), lim)
-            u1 = min(max(r1, -lim), lim)
-        RAW[0, i], RAW[1, i], TAU[0, i], TAU[1, i] = r0, r1, u0, u1
-        # the plant: RK4 of (2.10) in (S, D) (Plant.step; the pose follows in sim._BatchPlant)
-        T0, T1 = u0 + u1, u0 - u1
-        TM[0, i], TM[1, i] = T0, T1
-        A0, A1 = T0 * PL[0, 0, i], T1 * PL[0, 1, i]
-        S, D = PX[0, i], PX[1, i]
-        k10, k11 = _f(S, D, A0, A1, PL, i)
-        S2, D2 = k10 * h2 + S, k11 * h2 + D
-        k20, k21 = _f(S2, D2, A0, A1, PL, i)
-        S3, D3 = k20 * h2 + S, k21 * h2 + D
-        k30, k31 = _f(S3, D3, A0, A1, PL, i)
-        S4, D4 = k30 * dt + S, k31 * dt + D
-        k40, k41 = _f(S4, D4, A0, A1, PL, i)
-        st[0, 0, i], st[0, 1, i], st[1, 0, i], st[1, 1, i] = S, D, S2, D2
-        st[2, 0, i], st[2, 1, i], st[3, 0, i], st[3, 1, i] = S3, D3, S4, D4
-        dS = w[0] * S + w[1] * S2 + w[2] * S3 + w[3] * S4        # ΔΦ = (h/6) Σ b_i X_i
-        dD = w[0] * D + w[1] * D2 + w[2] * D3 + w[3] * D4
-        sums[0, i], sums[1, i] = dS, dD
-        F0 = PHI[0, i] + dS
-        F1 = PHI[1, i] + dD
-        PHI[0, i], PHI[1, i] = F0, F1
-        PX[0, i] = S + (w[0] * k10 + w[1] * k20 + w[2] * k30 + w[3] * k40)
-        PX[1, i] = D + (w[0] * k11 + w[1] * k21 + w[2] * k31 + w[3] * k41)
-        E[0, i] = (F0 + F1) * 0.5                           # (θ_R, θ_L)
-        E[1, i] = (F0 - F1) * 0.5
+                P0, P1, V0, V1 = OB[0, 0, i], OB[0, 1, i], OB[1, 0, i], OB[1, 1, i]
+            if not drive:
+                continue
+            # the wheel reference (WheelReference.advance) and η_d, at most max_lead ahead
+            wd0, wd1 = WD[0, i], WD[1, i]
+            if h != 0.0:
+                wd0 = AD[0, i] * h + wd0
+                wd1 = AD[1, i] * h + wd1
+            if k0 + s == 0:
+                e0, e1 = P0, P1
+            else:
+                e0 = min(max(ED[0, i] + wd0 * dt - P0, -max_lead), max_lead) + P0
+                e1 = min(max(ED[1, i] + wd1 * dt - P1, -max_lead), max_lead) + P1
+            ED[0, i], ED[1, i] = e0, e1
+            # the torque law (ComputedTorque.torque / PIBaseline.torque)
+            if law == 2:
+                d0, d1 = wd0 - V0, wd1 - V1
+                r0 = pi_kp * d0 + pi_ki * INTEG[0, i]
+                r1 = pi_kp * d1 + pi_ki * INTEG[1, i]
+                u0 = min(max(r0, -lim), lim)
+                u1 = min(max(r1, -lim), lim)
+                if not (r0 != u0 and r0 * d0 > 0.0):           # anti-windup
+                    INTEG[0, i] = INTEG[0, i] + d0 * dt
+                if not (r1 != u1 and r1 * d1 > 0.0):
+                    INTEG[1, i] = INTEG[1, i] + d1 * dt
+            else:
+                ep0, ep1 = e0 - P0, e1 - P1                     # e = η_d − η   (3.7)
+                de0, de1 = wd0 - V0, wd1 - V1                   # ė             (3.8)
+                if law == 0:
+                    U0 = de0 * kd + ep0 * kp                    # (3.15)
+                    U1 = de1 * kd + ep1 * kp
+                else:
+                    s0 = min(max((ep0 * lam + de0) * inv_eps, -1.0), 1.0)   # sat(s/ε) (3.22)
+                    s1 = min(max((ep1 * lam + de1) * inv_eps, -1.0), 1.0)
+                    U0 = s0 * k1 + de0 * lam                    # (3.27)-(3.29), ERRATA 3
+                    U1 = s1 * k1 + de1 * lam
+                if ad[s]:
+                    U0 = U0 + AD[0, i]
+                    U1 = U1 + AD[1, i]
+                r0, r1 = _torque(MOD[M_MH, 0, i], MOD[M_MH, 1, i], MOD[M_NH, 0, i],
+                                 MOD[M_NH, 1, i], half_b, U0, U1, V0, V1)
+                u0 = min(max(r0, -lim), lim)
+                u1 = min(max(r1, -lim), lim)
+            RAW[j, 0, i], RAW[j, 1, i], TAU[j, 0, i], TAU[j, 1, i] = r0, r1, u0, u1
+            if has_vel:
+                VEL[j, 0, i], VEL[j, 1, i] = V0, V1
+            if i < nw:
+                WDB[j, 0, i], WDB[j, 1, i] = wd0, wd1
+            if feed:
+                p = i_pend + s
+                PEND[p, 0, i], PEND[p, 1, i] = Y[0, i], Y[1, i]
+                PEND[p, 2, i], PEND[p, 3, i] = V0, V1
+                PEND[p, 4, i], PEND[p, 5, i] = u0, u1
+            # the plant: RK4 of (2.10) in (S, D) (Plant.step; the pose: sim._BatchPlant)
+            T0, T1 = u0 + u1, u0 - u1
+            TM[0, i], TM[1, i] = T0, T1
+            A0, A1 = T0 * PL[0, 0, i], T1 * PL[0, 1, i]
+            b0, b1, g0, g1 = PL[1, 0, i], PL[1, 1, i], PL[2, 0, i], PL[2, 1, i]
+            S1, D1 = PX[0, i], PX[1, i]
+            k10, k11 = _f(S1, D1, A0, A1, b0, b1, g0, g1)
+            S2, D2 = k10 * h2 + S1, k11 * h2 + D1
+            k20, k21 = _f(S2, D2, A0, A1, b0, b1, g0, g1)
+            S3, D3 = k20 * h2 + S1, k21 * h2 + D1
+            k30, k31 = _f(S3, D3, A0, A1, b0, b1, g0, g1)
+            S4, D4 = k30 * dt + S1, k31 * dt + D1
+            k40, k41 = _f(S4, D4, A0, A1, b0, b1, g0, g1)
+            st[j, 0, 0, i], st[j, 0, 1, i], st[j, 1, 0, i], st[j, 1, 1, i] = S1, D1, S2, D2
+            st[j, 2, 0, i], st[j, 2, 1, i], st[j, 3, 0, i], st[j, 3, 1, i] = S3, D3, S4, D4
+            dS = w[0] * S1 + w[1] * S2 + w[2] * S3 + w[3] * S4      # ΔΦ = (h/6) Σ b_i X_i
+            dD = w[0] * D1 + w[1] * D2 + w[2] * D3 + w[3] * D4
+            sums[j, 0, i], sums[j, 1, i] = dS, dD
+            F0 = PHI[0, i] + dS
+            F1 = PHI[1, i] + dD
+            PHI[0, i], PHI[1, i] = F0, F1
+            PX[0, i] = S1 + (w[0] * k10 + w[1] * k20 + w[2] * k30 + w[3] * k40)
+            PX[1, i] = D1 + (w[0] * k11 + w[1] * k21 + w[2] * k31 + w[3] * k41)
+            E[0, i] = (F0 + F1) * 0.5                               # (θ_R, θ_L)
+            E[1, i] = (F0 - F1) * 0.5
+    return m, due
 
 
 @_njit

@@ -237,6 +237,11 @@ class RLSIdentifier:
         if self.batch is None:
             self._update_float(elapsed)
             return True
+        self.solve(elapsed)
+        return True
+
+    def solve(self, elapsed):
+        """Run a batch's least-squares step that :meth:`_tick` found due (filters first)."""
         self._run_filters()
         from . import fused                  # the batch least squares, walker by walker
         w = self.walker
@@ -246,7 +251,6 @@ class RLSIdentifier:
                             self.d_hi, w.wheel_radius, w.wheel_mass, w.wheel_inertia,
                             w.half_track):
             self.updates += 1
-        return True
 
     # A batch does not filter sample by sample: the samples wait in a buffer until the next
     # least-squares update (or until it is full), then go through the filters at once. The
@@ -254,14 +258,18 @@ class RLSIdentifier:
     # s_n = A^n s_0 + Σ A^(n-k) b u_k: two matrix products instead of 9 n array operations.
     _PENDING = 64
 
-    def _slot(self):
+    def pending_rows(self):
+        """A batch's buffer of samples waiting for the filters, and its next free row."""
         if self._pending is None:
             self._pending = np.empty((self._PENDING, 6, self.batch))
         if self._n_pending == self._PENDING:
             self._run_filters()
-        j = self._n_pending
+        return self._pending, self._n_pending
+
+    def _slot(self):
+        buf, j = self.pending_rows()
         self._n_pending = j + 1
-        return self._pending[j]
+        return buf[j]
 
     def _block(self, n):
         key = (n, self._a)

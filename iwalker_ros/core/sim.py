@@ -6,10 +6,11 @@ Trajectory -> backstepping -> computed torque -> plant, with observers and the R
 One walker runs on Python floats through the component classes themselves (``Plant``,
 ``Encoder``, the observers, ``Backstepping``, ``WheelReference``, ``ComputedTorque``,
 ``RLSIdentifier``, ``DeadReckoning``). A batch (a list of loads and/or seeds) runs through a
-vectorised engine that keeps the right/left wheel pair stacked in (2, B) arrays, integrates the
-plant's RK4 in the wheel-sum/difference coordinates (where M̄ is diagonal) and integrates the
-poses and metrics after the fact over blocks of steps: the same equations, in fewer and larger
-array operations; ``test_core_sim`` checks that both give the same results.
+vector engine that keeps the right/left wheel pair stacked in (2, B) arrays: each control step
+is a compiled loop over the walkers (:mod:`.fused`, numba), the plant's RK4 in the
+wheel-sum/difference coordinates (where M̄ is diagonal), and the poses and metrics follow after
+the fact over blocks of steps: the same equations; ``test_core_sim`` checks that both give the
+same results. Without numba, 'auto' runs a batch walker by walker.
 """
 from dataclasses import dataclass, field, replace
 import math
@@ -58,7 +59,8 @@ class SimConfig:
     record_every: float = 0.01           # s between recorded samples (plots); 0 = none
     record_walkers: int = 64             # a batch records traces of its first walkers only
     engine: str = 'auto'                 # batch: 'vector' (stacked arrays), 'loop' (one walker
-    #                                      at a time), 'auto' (vector from 16 walkers up)
+    #                                      at a time), 'auto' (vector from 16 walkers up, if
+    #                                      numba is installed)
     workers: int = 1                     # batch: processes to split the walkers over
 
 
@@ -276,6 +278,12 @@ class _Setup:
 VECTOR_FROM = 16     # 'auto' engine: below this many walkers one-at-a-time loops are faster
 
 
+def compiled():
+    """Whether the vector engine's loops are compiled (numba); else 'auto' runs loops."""
+    from . import fused
+    return fused.available()
+
+
 def simulate(cfg, progress=None):
     """
     Run one closed-loop simulation (or a batch). Returns a :class:`Result`.
@@ -292,7 +300,8 @@ def simulate(cfg, progress=None):
     workers = min(setup.workers, setup.B)
     if workers > 1:
         res = _run_workers(setup, workers, progress)
-    elif setup.engine == 'vector' or (setup.engine == 'auto' and setup.B >= VECTOR_FROM):
+    elif setup.engine == 'vector' or (setup.engine == 'auto' and setup.B >= VECTOR_FROM
+                                      and compiled()):
         res = _run_batch(setup, progress)
     else:
         res = _run_loops(setup, progress)
@@ -539,14 +548,14 @@ class _BatchPlant:
     With M̄ = [[θ1, θ2], [θ2, θ1]] the dynamics decouple into
     (θ1 + θ2) Ṡ = τ_R + τ_L − b S + θ3 c D² and (θ1 − θ2) Ḋ = τ_R − τ_L − b D − θ3 c D S
     (c = r/2L); RK4 is invariant under this linear change of variables. Per step only the wheel
-    states are integrated (:func:`.fused.drive`, into the arrays of this object); the RK4 stage
+    states are integrated (:func:`.fused.run`, into the arrays of this object); the RK4 stage
     states are kept so that the pose (x, y, α) is integrated afterwards, in bulk, with the same
     RK4 weights (:meth:`poses`).
     """
 
     def __init__(self, walker, B, pose0, n_buf, dt):
         from . import fused                # (numba, imported only for a batch)
-        self._drive, self._poses = fused.drive, fused.poses
+        self._poses = fused.poses
         t1, t2, t3 = (np.broadcast_to(np.asarray(v, dtype=float), (B,)).copy()
                       for v in walker.theta())
         b, r, L = walker.motor_damping, walker.wheel_radius, walker.half_track
@@ -565,15 +574,6 @@ class _BatchPlant:
         self.sums = np.empty((n_buf, 2, B))        # step, (ΔΦ_S, ΔΦ_D)
         self.n = 0
         self.w = np.array([1.0, 2.0, 2.0, 1.0]) * (dt / 6.0)     # the RK4 weights
-
-    def step(self, law, ed_init, use_ad, h, dt, OB, WD, AD, ED, G, INTEG, MOD, half_b, RAW,
-             TAU):
-        """Run the torque law and the plant for one step, into the next buffer (fused.drive)."""
-        n = self.n
-        self._drive(law, ed_init, use_ad, h, dt, OB, WD, AD, ED, G, INTEG, MOD, half_b, RAW,
-                    TAU, self.PL, self.X, self.PHI, self.E, self.TM, self.buf[n],
-                    self.sums[n], self.w)
-        self.n = n + 1
 
     def poses(self, dt):
         """
@@ -650,19 +650,37 @@ def _run_batch(S, progress):
     OB = np.zeros((3, 2, B))
     P, V = OB[0], OB[1]
     Y = np.empty((2, B))
-    no_noise = np.zeros((2, B))
+    nrec = min(B, S.record_walkers) if S.rec_every else 0
+    bufs = {'tau': np.empty((block, 2, B)), 'raw': np.empty((block, 2, B))}
+    if use_obs:
+        bufs['vel'] = np.empty((block, 2, B))
+    if nrec:
+        for key, n in (('wd', 2), ('errs', 3), ('odom', 3)):
+            bufs[key] = np.zeros((block, n, nrec))
+    WD = np.zeros((2, B))            # η̇_d of the last command
+    AD = np.zeros((2, B))            # its backward difference over the command interval
+    ED = np.zeros((2, B))            # η_d (from the first step on)
+    SC = np.zeros(2)                 # the reference's (since, interval) of WheelReference
+    RS = np.zeros(5)                 # the identifier's clock, for fused.run
+    empty = np.empty((0, 2, B))      # (buffers that a call does not fill)
+    vel = bufs.get('vel', empty)
+    wdb = bufs['wd'] if nrec else np.empty((0, 2, 0))
+    no_rls = np.empty((0, 6, B))
     started = False                  # the observer starts at the first measurement
 
-    def observe():
+    def noise_rows():
+        if has_noise and encoder._i >= encoder.block:
+            encoder._draw()
+        return encoder._buf if has_noise else empty
+
+    def observe(k):
+        """Measure and observe step k (fused.run without the torque law and the plant)."""
         nonlocal started
-        noise = no_noise
-        if has_noise:
-            if encoder._i >= encoder.block:
-                encoder._draw()
-            noise = encoder._buf[encoder._i]
-            encoder._i += 1
-        fused.observe(obs_kind, not started, has_noise, q, noise, Y, OB, og, MOD, dt,
-                      plant.E, plant.TM, plant.X)
+        fused.run(1, k, False, False, not started, obs_kind, law, has_noise, q, noise_rows(),
+                  encoder._i, Y, OB, og, MOD, half_b, dt, SC, WD, AD, ED, G, integ, plant.PL,
+                  plant.X, plant.PHI, plant.E, plant.TM, bufs['raw'], bufs['tau'], vel, wdb, 0,
+                  plant.buf, plant.sums, plant.w, empty, 0, no_rls, 0, RS)
+        encoder._i += has_noise
         started = True
 
     # pre-roll at rest (zero torque), as in the one-walker runner (the plant does not move):
@@ -680,7 +698,7 @@ def _run_batch(S, progress):
     fast_odom = None
     j = k0 = 0
     for k in range(n_pre):
-        observe()
+        observe(k - n_pre)
         np.copyto(pre_in[j], P if k > n_raw else Y)
         j += 1
         if j == block or k + 1 == m_anchor or k + 1 == n_pre:
@@ -699,36 +717,32 @@ def _run_batch(S, progress):
     ref = S.ref
     rs = _RefSample()
     metrics = Metrics(S.transient, S.walker.torque_limit)
-    nrec = min(B, S.record_walkers) if S.rec_every else 0
-    bufs = {'tau': np.empty((block, 2, B)), 'raw': np.empty((block, 2, B))}
-    if use_obs:
-        bufs['vel'] = np.empty((block, 2, B))
-    if nrec:
-        for key, n in (('wd', 2), ('errs', 3), ('odom', 3)):
-            bufs[key] = np.zeros((block, n, nrec))
     rec = {k: [] for k in TRACE_KEYS}
-    TAU = np.zeros((2, B))
     errs = np.zeros((3, B))
-    WD = np.zeros((2, B))            # η̇_d of the last command
-    AD = np.zeros((2, B))            # its backward difference over the command interval
-    ED = np.zeros((2, B))            # η_d (from the first step on)
-    t_cmd, interval, since = None, 0.0, 0.0
-    od_buf, n_od, od_t0 = np.empty((n_outer + 1, 2, B)), 0, 0
+    t_cmd = None
+    od_buf, n_od = np.empty((n_outer + 1, 2, B)), 0
+    if S.pose_truth:
+        od_buf = od_buf[:0]
     opose = tuple(np.full(B, float(v)) for v in S.pose0)
-    j = k0 = 0
+    rec_rls = bool(nrec and rls is not None)
+    n_steps = S.n_steps
+    j = k0 = k = 0
+    observed = False
     t_wall = last_progress = time.perf_counter()
-    for k in range(S.n_steps):
+    # Python runs between the steps only what happens at slower rates (the outer loop, the
+    # identifier's least squares, the bulk work of a block); fused.run does the steps
+    while k < n_steps:
         if j == block or (S.pose_truth and j and k % n_outer == 0):
             _flush_batch(metrics, plant, S, k0, j, bufs, rec, nrec)
             k0, j = k, 0
         t = k * dt
-        observe()
-        if not S.pose_truth:
-            if not n_od:
-                od_t0 = k
-            np.copyto(od_buf[n_od], P)
-            n_od += 1
         if k % n_outer == 0:
+            if not observed:
+                observe(k)
+                if not S.pose_truth:
+                    np.copyto(od_buf[n_od], P)
+                    n_od += 1
+                observed = True
             # the pose at this sample (odometry, or the truth), then the kinematic law (3.3)
             if S.pose_truth:
                 opose = plant.pose
@@ -739,7 +753,7 @@ def _run_batch(S, progress):
                 if fast_odom is not None:
                     opose = fast_odom.update(stack)
                 else:
-                    oxs, oys, oas = odom.update_series(np.arange(od_t0, od_t0 + n_od) * dt,
+                    oxs, oys, oas = odom.update_series(np.arange(k - n_od + 1, k + 1) * dt,
                                                        stack[:, 0], stack[:, 1])
                     opose = (oxs[-1], oys[-1], oas[-1])
                 n_od = 0
@@ -750,35 +764,62 @@ def _run_batch(S, progress):
             # WheelReference.set_command
             W_new = np.stack([(v_d + L * w_d) / r, (v_d - L * w_d) / r])
             if t_cmd is not None and t > t_cmd:
-                interval = t - t_cmd
-                AD = (W_new - WD) / interval
+                SC[1] = t - t_cmd
+                AD = (W_new - WD) / SC[1]
             else:
                 AD = 0.0 * W_new
-                interval = 0.0
-            WD, t_cmd, since = W_new, t, 0.0
-        # WheelReference.advance: η̇_d = WD + AD h, AD fed forward while inside the interval
-        h = since if since < interval else interval
-        since += dt
-        # the torque law (ComputedTorque.torque / PIBaseline.torque), into the block buffers,
-        # and the plant step
-        RAW, TAU = bufs['raw'][j], bufs['tau'][j]
-        plant.step(law, k == 0, since < interval, h, dt, OB, WD, AD, ED, G, integ, MOD, half_b,
-                   RAW, TAU)
-        if use_obs:
-            bufs['vel'][j] = V
+                SC[1] = 0.0
+            WD, t_cmd, SC[0] = W_new, t, 0.0
+        # steps up to the next slower event
+        n = min(n_steps, (k // n_outer + 1) * n_outer) - k
+        n = min(n, block - j)
+        noise = noise_rows() if not observed else (encoder._buf if has_noise else empty)
+        if has_noise:
+            n = min(n, encoder.block - encoder._i + observed)
+        if rec_rls:
+            n = min(n, (-k) % S.rec_every + 1)
+        feed = rls is not None and rls.filters is not None
+        if feed:
+            if rls._dt != dt:
+                rls._set_dt(dt)
+            pend, i_pend = rls.pending_rows()
+            n = min(n, len(pend) - i_pend)
+            RS[:4] = rls.time, rls.t_since, rls.update_period, rls.warmup
+        else:
+            pend, i_pend, n = no_rls, 0, (1 if rls is not None else n)
+        done, due = fused.run(n, k, observed, True, not started, obs_kind, law, has_noise, q,
+                              noise, encoder._i, Y, OB, og, MOD, half_b, dt, SC, WD, AD, ED, G,
+                              integ, plant.PL, plant.X, plant.PHI, plant.E, plant.TM,
+                              bufs['raw'], bufs['tau'], vel, wdb, j, plant.buf, plant.sums,
+                              plant.w, od_buf, n_od, pend, i_pend, RS)
+        n_obs = done - observed
+        started = True
+        if has_noise:
+            encoder._i += n_obs
+        if not S.pose_truth:
+            n_od += n_obs
         if nrec:
-            bufs['wd'][j] = (WD + AD * h if h else WD)[:, :nrec]
-            bufs['errs'][j] = errs[:, :nrec]
-            bufs['odom'][j] = [p[:nrec] for p in opose]
-        if rls is not None and rls.update_stacked(dt, Y, V, TAU) and cfg.adaptive:
-            th = rls.theta
-            MOD = model_rows(th[:, 0], th[:, 1], th[:, 2])
-        if nrec and rls is not None and k % S.rec_every == 0:
+            bufs['errs'][j:j + done] = errs[:, :nrec]
+            bufs['odom'][j:j + done] = np.stack([p[:nrec] for p in opose])
+        observed = False
+        k += done
+        j += done
+        plant.n = j
+        if feed:
+            rls._n_pending = i_pend + done
+            rls.time, rls.t_since = RS[0], RS[1]
+            if due:
+                rls.solve(RS[4])
+                if cfg.adaptive:
+                    th = rls.theta
+                    MOD = model_rows(th[:, 0], th[:, 1], th[:, 2])
+        elif rls is not None:            # the identifier's first sample (no pre-roll)
+            rls.update_stacked(dt, Y, V, bufs['tau'][j - 1])
+        if rec_rls and (k - 1) % S.rec_every == 0:
             for key, v in zip(('theta1', 'theta2', 'theta3', 'load_mass', 'cg_offset'),
                               rls.estimate()):
                 rec[key].append(np.array(v[:nrec]))
-        j += 1
-        if progress is not None and (k & 255) == 0:
+        if progress is not None:
             now = time.perf_counter()
             if now - last_progress > 0.5:
                 progress(t, S.duration)
@@ -830,43 +871,3 @@ def _flush_batch(metrics, plant, S, k0, n, bufs, rec, nrec):
                    ('wd_r', wd[:, 0]), ('wd_l', wd[:, 1]),
                    ('ox', od[:, 0]), ('oy', od[:, 1]), ('oa', od[:, 2])):
         rec[key].append(np.array(v[sel]))
-
-
-def throughput(duration=None, batch=1000, batch_duration=10.0, rate=1000.0, workers=1,
-               **settings):
-    """
-    Measure the simulator speed on this computer (``iwalker bench``, README): returns a dict.
-
-    One walker: the default ``iwalker sim`` run (figure eight, SMC, state feedback; one full
-    period unless ``duration``) at ``rate``, timed as a whole (set-up included), as
-    ``one_walker_real_time_factor`` = simulated / wall seconds. Then ``batch`` walkers (loads
-    spread over 26-46 kg, one seed each) for ``batch_duration`` s as
-    ``batch_walker_seconds_per_second`` (the 1 s pre-roll at rest not counted), split over
-    ``workers`` processes. ``settings`` go to :class:`SimConfig` for both runs. The ``*_cpu``
-    figures divide by this process's CPU time instead of the wall time.
-    """
-    out = {'rate_hz': float(rate), 'workers': int(workers)}
-    cfg = SimConfig(duration=duration, rate=rate, record_every=0, **settings)
-    t0, c0 = time.perf_counter(), time.process_time()
-    res = simulate(cfg)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    sim_s = res.metrics['sim_time_s']
-    out.update({'one_walker_sim_s': sim_s, 'one_walker_wall_s': wall,
-                'one_walker_cpu_s': cpu, 'one_walker_real_time_factor': sim_s / wall,
-                'one_walker_real_time_factor_per_cpu': sim_s / cpu if cpu > 0 else None})
-    if batch:
-        loads = np.linspace(26.0, 46.0, batch) if batch > 1 else [36.0]
-        cfg = SimConfig(duration=batch_duration, rate=rate, record_every=0,
-                        load_mass=list(loads), seed=list(range(1, batch + 1)), workers=workers,
-                        **settings)
-        t0, c0 = time.perf_counter(), time.process_time()
-        res = simulate(cfg)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        ws = batch * batch_duration
-        out.update({'batch_walkers': int(batch), 'batch_sim_s': float(batch_duration),
-                    'batch_wall_s': wall, 'batch_walker_seconds_per_second': ws / wall})
-        if workers == 1:
-            # per second of this process's CPU: what an idle core does, whatever else runs
-            out.update({'batch_cpu_s': cpu,
-                        'batch_walker_seconds_per_cpu_second': ws / cpu if cpu > 0 else None})
-    return out
