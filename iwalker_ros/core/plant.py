@@ -159,10 +159,10 @@ class Encoder:
             self._buf = draw.tolist()
             return
         # a batch: the generators of a chunk of walkers fill the rows of a scratch array in
-        # place, which is scaled and copied, transposed, into (block, 2, walkers) while it is
-        # in the cache; the same numbers as uniform()/normal() (low + range·u, σ·n)
+        # place with unit draws, which are copied, transposed, into (step, wheel, walker)
+        # while they are in the cache; a sample is lo + span·u as uniform()/normal() make it
         chunk = 64
-        if getattr(self, '_raw', None) is None:
+        if self._buf is None:
             self._raw = np.empty((min(chunk, self.batch),) + shape)
             self._buf = np.empty(shape + (self.batch,))
         raw, buf = self._raw, self._buf
@@ -174,13 +174,16 @@ class Encoder:
                     g.random(out=row)
                 else:
                     g.standard_normal(out=row)
-            if uniform:
-                rows *= self.noise - (-self.noise)
-                rows += -self.noise
-            else:
-                rows *= self.noise
-                rows += 0.0
             np.copyto(buf[:, :, c0:c0 + len(rows)], rows.transpose(1, 2, 0))
+
+    @property
+    def lo(self):
+        """A noise sample is lo + span·u for the unit draw u (batch: sim's compiled loop)."""
+        return -self.noise if self.model == 'uniform' else 0.0
+
+    @property
+    def span(self):
+        return self.noise - (-self.noise) if self.model == 'uniform' else self.noise
 
     def measure(self, eta_r, eta_l):
         """Measured (θ_R, θ_L)."""

@@ -244,12 +244,9 @@ class RLSIdentifier:
         """Run a batch's least-squares step that :meth:`_tick` found due (filters first)."""
         self._run_filters()
         from . import fused                  # the batch least squares, walker by walker
-        w = self.walker
-        if fused.rls_update(self.filters, self._thb, self._Pb, self.excitation, self._lam_d,
-                            w.motor_damping, self.alpha, self.threshold,
-                            math.exp(self.beta * elapsed), self.p_max, self.m_lo, self.m_hi,
-                            self.d_hi, w.wheel_radius, w.wheel_mass, w.wheel_inertia,
-                            w.half_track):
+        self._thb, self._Pb = (np.ascontiguousarray(a) for a in (self._thb, self._Pb))
+        if fused.rls_update(np.ascontiguousarray(self.filters.transpose(2, 0, 1)), self._thb,
+                            self._Pb, self.excitation, fused.rls_params(self), elapsed):
             self.updates += 1
 
     # A batch does not filter sample by sample: the samples wait in a buffer until the next

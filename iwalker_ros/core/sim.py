@@ -626,67 +626,95 @@ def _run_batch(S, progress):
     # steps per block of bulk work: its (steps, walkers) arrays stay in the cache (~128 kB)
     block = max(4, min(64, 16384 // B))
     plant = _BatchPlant(S.true_walker, B, S.pose0, block, dt)
-    encoder = Encoder(S.counts, S.noise, S.noise_model, S.seeds, block=256)
+    # noise drawn ~1000 steps at a time (a call per walker), at most ~16 MB of it
+    encoder = Encoder(S.counts, S.noise, S.noise_model, S.seeds,
+                      block=max(64, min(1024, (1 << 20) // B)))
     q, has_noise = encoder.q, S.noise > 0.0
-    kin = Backstepping(**S.g['backstepping'])
+    no_noise = np.zeros((0, 2, 0))
     nom = S.nominal
-
-    def model_rows(t1, t2, t3):
-        return fused.model_rows(t1, t2, t3, nom.b, nom.r, nom.L, B)
-
-    MOD, half_b = model_rows(nom.theta1, nom.theta2, nom.theta3), 0.5 * nom.b
+    MOD, half_b = fused.model_rows(nom.theta1, nom.theta2, nom.theta3, nom.b, nom.r, nom.L,
+                                   B), 0.5 * nom.b
     law = fused.LAWS[cfg.controller]
-    d, p = S.g['dynamic'], S.g['pi']
+    d, p, kg = S.g['dynamic'], S.g['pi'], S.g['backstepping']
     G = fused.gains(kp=d['kp'], kd=d['kd'], lam=d['smc_lambda'], k1=d['smc_k1'],
                     inv_eps=1.0 / S.smc_eps, lim=S.walker.torque_limit,
                     max_lead=d['max_reference_lead'], pi_kp=p['pi_kp'], pi_ki=p['pi_ki'])
+    KIN = np.array([kg['k_x'], kg['k_y'], kg['k_alpha'], kg['max_linear_speed'],
+                    kg['max_angular_speed'], kg['max_linear_accel'], kg['max_angular_accel'],
+                    S.dt_outer, r, L, 0.5 * r / L, 0.5 * r])
     integ = np.zeros((2, B))
     rls = RLSIdentifier(S.walker, batch=B, **S.g['rls']) if S.identify else None
     odom = DeadReckoning(r, L, S.pose0, anchor_time=S.anchor_time)
     # the observer (its state OB = (P, V, X)); 'none' passes the angles and the true velocity
     obs_kind = fused.OBSERVERS[cfg.observer]
-    use_obs = obs_kind != 0
     og = fused.observer_gains(cfg.observer, S.g['observer'], dt)
     OB = np.zeros((3, 2, B))
     P, V = OB[0], OB[1]
     Y = np.empty((2, B))
     nrec = min(B, S.record_walkers) if S.rec_every else 0
     bufs = {'tau': np.empty((block, 2, B)), 'raw': np.empty((block, 2, B))}
-    if use_obs:
+    if obs_kind:
         bufs['vel'] = np.empty((block, 2, B))
-    if nrec:
-        for key, n in (('wd', 2), ('errs', 3), ('odom', 3)):
-            bufs[key] = np.zeros((block, n, nrec))
+    for key, n in (('wd', 2), ('errs', 3), ('odom', 3)):
+        bufs[key] = np.zeros((block, n, nrec))
+    # the closed loop's state (fused.run)
     WD = np.zeros((2, B))            # η̇_d of the last command
     AD = np.zeros((2, B))            # its backward difference over the command interval
     ED = np.zeros((2, B))            # η_d (from the first step on)
-    SC = np.zeros(2)                 # the reference's (since, interval) of WheelReference
-    RS = np.zeros(5)                 # the identifier's clock, for fused.run
-    empty = np.empty((0, 2, B))      # (buffers that a call does not fill)
-    vel = bufs.get('vel', empty)
-    wdb = bufs['wd'] if nrec else np.empty((0, 2, 0))
-    no_rls = np.empty((0, 6, B))
+    LAST = np.zeros((2, B))          # the last (v_d, ω_d), for the acceleration limits
+    ERR = np.zeros((3, B))           # the tracking errors (3.1) of the last command
+    OPU = np.zeros((3, B))           # the pose they were computed from
+    SC = np.zeros(5)                 # (since, interval, t_cmd, has t_cmd, has last command)
+    RS = np.zeros(4)                 # the identifier's clock
+    REF = np.stack([S.ref.x, S.ref.y, S.ref.alpha, S.ref.v, S.ref.omega])
+    none3, none2 = np.zeros((3, 0)), np.zeros((2, 0))
+    od_buf = np.empty((0 if S.pose_truth else n_outer + 1, 2, B))
+    empty = np.empty((0, 2, B))
+    F = TH = PB = EX = RP = None
     started = False                  # the observer starts at the first measurement
+    OPOSE, ODS = none3, none2        # the dead reckoning's (x, y, α) and (S, D)
 
-    def noise_rows():
+    def steps(n, k, drive, n_od, pose_given=False, j=0):
+        """Run n steps from k (fused.run); returns the odometry rows then in od_buf."""
+        nonlocal started, F, TH, PB, EX, RP
         if has_noise and encoder._i >= encoder.block:
             encoder._draw()
-        return encoder._buf if has_noise else empty
-
-    def observe(k):
-        """Measure and observe step k (fused.run without the torque law and the plant)."""
-        nonlocal started
-        fused.run(1, k, False, False, not started, obs_kind, law, has_noise, q, noise_rows(),
-                  encoder._i, Y, OB, og, MOD, half_b, dt, SC, WD, AD, ED, G, integ, plant.PL,
-                  plant.X, plant.PHI, plant.E, plant.TM, bufs['raw'], bufs['tau'], vel, wdb, 0,
-                  plant.buf, plant.sums, plant.w, empty, 0, no_rls, 0, RS)
-        encoder._i += has_noise
+        feed = rls is not None and rls.filters is not None
+        if feed and RP is None:
+            if rls._dt != dt:
+                rls._set_dt(dt)
+            rls._run_filters()            # from here on the filters run sample by sample
+            rls._thb, rls._Pb = (np.ascontiguousarray(a) for a in (rls._thb, rls._Pb))
+            # (the filter state walker by walker while the loop runs; rls sees it by a view)
+            F = np.ascontiguousarray(rls.filters.transpose(2, 0, 1))
+            rls.filters = F.transpose(1, 2, 0)
+            TH, PB, EX, RP = rls._thb, rls._Pb, rls.excitation, fused.rls_params(rls)
+        if feed:
+            RS[:] = rls.time, rls.t_since, rls.update_period, rls.warmup
+        n_od, ls = fused.run(
+            n, k, drive, not started, pose_given, obs_kind, law, has_noise, q,
+            encoder._buf if has_noise else no_noise, encoder.lo, encoder.span, encoder._i, Y,
+            OB, og, MOD, half_b, dt, SC, WD, AD, ED, LAST, G, integ, KIN, REF, n_outer,
+            od_buf if drive else empty, n_od, ODS, OPOSE,
+            np.stack(plant.pose) if pose_given else none3, OPU, ERR, plant.PL, plant.X,
+            plant.PHI, plant.E, plant.TM, plant.w, bufs['raw'], bufs['tau'],
+            bufs.get('vel', empty), bufs['wd'], bufs['errs'], bufs['odom'], j, plant.buf,
+            plant.sums, feed, bool(cfg.adaptive), F if feed else np.zeros((0, 3, 6)),
+            TH if feed else none3, PB if feed else np.zeros((3, 3, 0)),
+            EX if feed else np.zeros(0), RP if feed else np.zeros(15), RS, nom.b, nom.r, nom.L)
         started = True
+        if has_noise:
+            encoder._i += n
+        if feed:
+            rls.time, rls.t_since = RS[0], RS[1]
+            rls.updates += ls
+        elif rls is not None:            # the identifier's first sample starts its filters
+            rls.update_stacked(dt, Y, V, bufs['tau'][j] if drive else np.zeros((2, B)))
+        return n_od
 
     # pre-roll at rest (zero torque), as in the one-walker runner (the plant does not move):
     # the odometry anchors on the raw angles, then integrates the observer's
     n_pre = S.n_pre
-    zero = np.zeros((2, B))
     pre_t = (np.arange(n_pre) - n_pre) * dt
     n_raw = 0
     while n_raw < n_pre and not pre_t[n_raw] - pre_t[0] >= S.anchor_time:
@@ -698,7 +726,7 @@ def _run_batch(S, progress):
     fast_odom = None
     j = k0 = 0
     for k in range(n_pre):
-        observe(k - n_pre)
+        steps(1, k - n_pre, False, 0)
         np.copyto(pre_in[j], P if k > n_raw else Y)
         j += 1
         if j == block or k + 1 == m_anchor or k + 1 == n_pre:
@@ -709,112 +737,39 @@ def _run_batch(S, progress):
             else:
                 fast_odom.update(pre_in[:j])
             j, k0 = 0, k + 1
-        if rls is not None and rls.update_stacked(dt, Y, V if use_obs else zero, zero) \
-                and cfg.adaptive:
-            th = rls.theta
-            MOD = model_rows(th[:, 0], th[:, 1], th[:, 2])
+    if fast_odom is not None:
+        OPOSE = np.stack([fast_odom.x, fast_odom.y, fast_odom.alpha])
+        ODS = np.stack([fast_odom.S, fast_odom.D])
+    elif not S.pose_truth:
+        # the odometry anchors after the pre-roll: that phase runs walker by walker
+        return _run_loops(S, progress)
 
-    ref = S.ref
-    rs = _RefSample()
     metrics = Metrics(S.transient, S.walker.torque_limit)
     rec = {k: [] for k in TRACE_KEYS}
-    errs = np.zeros((3, B))
-    t_cmd = None
-    od_buf, n_od = np.empty((n_outer + 1, 2, B)), 0
-    if S.pose_truth:
-        od_buf = od_buf[:0]
-    opose = tuple(np.full(B, float(v)) for v in S.pose0)
     rec_rls = bool(nrec and rls is not None)
     n_steps = S.n_steps
-    j = k0 = k = 0
-    observed = False
+    j = k0 = k = n_od = 0
     t_wall = last_progress = time.perf_counter()
-    # Python runs between the steps only what happens at slower rates (the outer loop, the
-    # identifier's least squares, the bulk work of a block); fused.run does the steps
+    # Python runs between the steps only the bulk work of a block and the recording
     while k < n_steps:
         if j == block or (S.pose_truth and j and k % n_outer == 0):
             _flush_batch(metrics, plant, S, k0, j, bufs, rec, nrec)
             k0, j = k, 0
-        t = k * dt
-        if k % n_outer == 0:
-            if not observed:
-                observe(k)
-                if not S.pose_truth:
-                    np.copyto(od_buf[n_od], P)
-                    n_od += 1
-                observed = True
-            # the pose at this sample (odometry, or the truth), then the kinematic law (3.3)
-            if S.pose_truth:
-                opose = plant.pose
-            else:
-                stack = od_buf[:n_od]
-                if fast_odom is None and odom.anchored:
-                    fast_odom = _BatchOdometry(odom)
-                if fast_odom is not None:
-                    opose = fast_odom.update(stack)
-                else:
-                    oxs, oys, oas = odom.update_series(np.arange(k - n_od + 1, k + 1) * dt,
-                                                       stack[:, 0], stack[:, 1])
-                    opose = (oxs[-1], oys[-1], oas[-1])
-                n_od = 0
-            rs.x, rs.y, rs.alpha, rs.v, rs.omega = (ref.x[k], ref.y[k], ref.alpha[k],
-                                                    ref.v[k], ref.omega[k])
-            v_d, w_d, e3 = kin.command(opose[0], opose[1], opose[2], rs, S.dt_outer)
-            errs = np.stack(e3)
-            # WheelReference.set_command
-            W_new = np.stack([(v_d + L * w_d) / r, (v_d - L * w_d) / r])
-            if t_cmd is not None and t > t_cmd:
-                SC[1] = t - t_cmd
-                AD = (W_new - WD) / SC[1]
-            else:
-                AD = 0.0 * W_new
-                SC[1] = 0.0
-            WD, t_cmd, SC[0] = W_new, t, 0.0
-        # steps up to the next slower event
-        n = min(n_steps, (k // n_outer + 1) * n_outer) - k
-        n = min(n, block - j)
-        noise = noise_rows() if not observed else (encoder._buf if has_noise else empty)
+        n = min(n_steps - k, block - j)
+        if S.pose_truth:                 # each outer step starts with the pose of the flush
+            n = min(n, n_outer - k % n_outer)
         if has_noise:
-            n = min(n, encoder.block - encoder._i + observed)
+            if encoder._i >= encoder.block:
+                encoder._draw()
+            n = min(n, encoder.block - encoder._i)
         if rec_rls:
             n = min(n, (-k) % S.rec_every + 1)
-        feed = rls is not None and rls.filters is not None
-        if feed:
-            if rls._dt != dt:
-                rls._set_dt(dt)
-            pend, i_pend = rls.pending_rows()
-            n = min(n, len(pend) - i_pend)
-            RS[:4] = rls.time, rls.t_since, rls.update_period, rls.warmup
-        else:
-            pend, i_pend, n = no_rls, 0, (1 if rls is not None else n)
-        done, due = fused.run(n, k, observed, True, not started, obs_kind, law, has_noise, q,
-                              noise, encoder._i, Y, OB, og, MOD, half_b, dt, SC, WD, AD, ED, G,
-                              integ, plant.PL, plant.X, plant.PHI, plant.E, plant.TM,
-                              bufs['raw'], bufs['tau'], vel, wdb, j, plant.buf, plant.sums,
-                              plant.w, od_buf, n_od, pend, i_pend, RS)
-        n_obs = done - observed
-        started = True
-        if has_noise:
-            encoder._i += n_obs
-        if not S.pose_truth:
-            n_od += n_obs
-        if nrec:
-            bufs['errs'][j:j + done] = errs[:, :nrec]
-            bufs['odom'][j:j + done] = np.stack([p[:nrec] for p in opose])
-        observed = False
-        k += done
-        j += done
+        if rls is not None and rls.filters is None:
+            n = 1
+        n_od = steps(n, k, True, n_od, S.pose_truth and k % n_outer == 0, j)
+        k += n
+        j += n
         plant.n = j
-        if feed:
-            rls._n_pending = i_pend + done
-            rls.time, rls.t_since = RS[0], RS[1]
-            if due:
-                rls.solve(RS[4])
-                if cfg.adaptive:
-                    th = rls.theta
-                    MOD = model_rows(th[:, 0], th[:, 1], th[:, 2])
-        elif rls is not None:            # the identifier's first sample (no pre-roll)
-            rls.update_stacked(dt, Y, V, bufs['tau'][j - 1])
         if rec_rls and (k - 1) % S.rec_every == 0:
             for key, v in zip(('theta1', 'theta2', 'theta3', 'load_mass', 'cg_offset'),
                               rls.estimate()):
@@ -822,7 +777,7 @@ def _run_batch(S, progress):
         if progress is not None:
             now = time.perf_counter()
             if now - last_progress > 0.5:
-                progress(t, S.duration)
+                progress(k * dt, S.duration)
                 last_progress = now
     if j:
         _flush_batch(metrics, plant, S, k0, j, bufs, rec, nrec)
