@@ -628,6 +628,12 @@ def measure_core(duration, batch, batch_duration=2.0, workers=None):
                                engine='vector', **base))
     out['batch_setup_time_s'] = time.perf_counter() - t0
     out['batch_compiled'] = sim.compiled()
+    # one walker through the compiled loop (iwalker sim --engine vector), set-up done above
+    if out['batch_compiled']:
+        t0 = time.perf_counter()
+        sim.simulate(sim.SimConfig(duration=duration, engine='vector', **base))
+        out['single_compiled_wall_time_s'] = wall = time.perf_counter() - t0
+        out['single_compiled_speed_x_realtime'] = simulated / wall
     for label, n in (('batch', 1), ('batch_parallel', workers)):
         if label == 'batch_parallel' and (n < 2 or batch < 2):
             continue
@@ -823,7 +829,11 @@ def format_table(res):
         lines += ['', f"4. core simulator alone (no ROS): figure eight, SMC + HGO, adaptive, "
                   f"{core['rate_hz']:g} Hz",
                   f"one walker: {core['single_speed_x_realtime']:.0f}x real time "
-                  f"({_num(core['single_speed_x_realtime_per_cpu'])}x per CPU second)",
+                  f"({_num(core['single_speed_x_realtime_per_cpu'])}x per CPU second) through "
+                  f"the component classes"
+                  + (f"; {core['single_compiled_speed_x_realtime']:.0f}x compiled "
+                     f"(--engine vector)" if 'single_compiled_speed_x_realtime' in core
+                     else ''),
                   f"batch of {core['batch_size']}: {core['batch_walker_seconds_per_s']:.0f} "
                   f"walker-seconds per second "
                   f"({_num(core['batch_walker_seconds_per_cpu_second'])} per CPU second)"

@@ -128,6 +128,10 @@ def build_parser():
     p.add_argument('--workers', type=_workers, default='auto', metavar='N',
                    help='processes to spread a --batch over (default auto: one per CPU for '
                    f'{AUTO_WORKERS_FROM} walkers or more, else 1)')
+    p.add_argument('--engine', choices=('auto', 'vector', 'loop'), default='auto',
+                   help='vector: the compiled loop (numba; one walker too, after ~0.6 s of '
+                   'set-up), loop: walker by walker through the component classes; auto: '
+                   'vector for batches of 16 or more, else loop')
     p.add_argument('--json', action='store_true', help='print one JSON object (SI units)')
     p.add_argument('--plot', metavar='DIR', help='write PNG figures to DIR')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
@@ -268,7 +272,7 @@ def make_config(args):
                     rate=args.rate or 1000.0, outer_rate=args.outer_rate or 100.0,
                     noise=noise, noise_model=noise_model, counts_per_rev=counts, seed=seeds,
                     pose_source=args.pose_source, transient=args.transient, walker=walker,
-                    gains=gains, record_every=record, record_walkers=8,
+                    gains=gains, record_every=record, record_walkers=8, engine=args.engine,
                     workers=auto_workers(args.batch) if args.workers == 'auto' else args.workers)
     if args.outer_rate is not None and args.rate is None and args.outer_rate > 1000.0:
         raise UsageError(f'--outer-rate {args.outer_rate:g} exceeds --rate (1000)')

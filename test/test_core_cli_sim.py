@@ -28,6 +28,17 @@ def test_json_has_the_design_keys_in_si_units(capsys):
     assert m['observer_rms_velocity_error_rad_s'] > 0.0
 
 
+def test_engine_vector_runs_one_walker_compiled_with_the_same_results(capsys):
+    args = ('--duration', '25', '--observer', 'hgo', '--noise', '0.02', '--adaptive', '--json')
+    outs = []
+    for engine in ('loop', 'vector'):
+        code, out, _ = run(capsys, '--engine', engine, *args)
+        assert code == 0
+        outs.append(json.loads(out))
+    for key in ('rms_position_error_m', 'max_abs_torque_nm', 'identified_load_mass_kg'):
+        assert outs[1][key] == pytest.approx(outs[0][key], rel=1e-6), key
+
+
 def test_table_is_readable(capsys):
     code, out, _ = run(capsys, '--trajectory', 'circle', '--controller', 'pd', '--duration',
                        '25')

@@ -51,6 +51,25 @@ def test_vector_engine_gives_the_single_walker_results(case):
                                            rtol=1e-6, atol=1e-9, err_msg=key)
 
 
+@pytest.mark.parametrize('case', CASES[1:3] + CASES[5:6], ids=IDS[1:3] + IDS[5:6])
+def test_one_walker_on_the_compiled_engine_gives_the_component_classes_results(case):
+    common = dict(duration=10.0, transient=3.0, record_every=0.05, load_mass=31.0, seed=5,
+                  **case)
+    fast = simulate(SimConfig(engine='vector', **common))
+    ref = simulate(SimConfig(engine='loop', **common))
+    compare(_as_batch(fast), [ref], rtol=1e-6)
+    assert isinstance(fast.metrics['rms_position_error_m'], float)
+    for key in ('x', 'tau_r', 'ox'):
+        np.testing.assert_allclose(fast.traces[key], ref.traces[key], rtol=1e-6, atol=1e-9,
+                                   err_msg=key)
+
+
+def _as_batch(res):
+    m = {k: ([[x] for x in v] if k in ('identified_theta', 'true_theta') else
+             v if k == 'sim_time_s' or v is None else [v]) for k, v in res.metrics.items()}
+    return type(res)(m, res.traces, res.config, res.messages)
+
+
 def test_batch_of_loads_and_seeds_differs_per_walker_and_repeats_exactly():
     cfg = SimConfig(load_mass=[26.0, 26.0, 46.0], seed=[1, 2, 1], observer='smo', noise=0.02,
                     duration=25.0, transient=5.0, record_every=0)

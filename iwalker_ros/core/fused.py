@@ -91,7 +91,7 @@ def observer_gains(kind, g, dt):
 
 
 def rls_params(rls):
-    """The settings of an RLSIdentifier (its filter at its dt) as the float array RP."""
+    """Return the settings of an RLSIdentifier (its filter at its dt) as the array RP."""
     w = rls.walker
     return np.array([rls._a, rls._lam_d, w.motor_damping, rls.alpha, rls.threshold, rls.beta,
                      rls.p_max, rls.m_lo, rls.m_hi, rls.d_hi, w.wheel_radius, w.wheel_mass,
@@ -504,7 +504,7 @@ def dead_reckoning(P, S0, D0, x, y, alpha, cw, hr):
 
 @_njit
 def _ls_walker(i, F, TH, PB, EX, RP, elapsed):
-    """The least-squares step of walker i (see :func:`rls_update`); True if it updated."""
+    """Run the least-squares step of walker i (:func:`rls_update`); True if it updated."""
     acc_r, acc_l, f_ar, f_al, z_r, z_l = _regressors(
         F[i, 0, 0], F[i, 1, 0], F[i, 2, 0], F[i, 0, 1], F[i, 1, 1], F[i, 2, 1],
         F[i, 2, 2], F[i, 2, 3], F[i, 2, 4], F[i, 2, 5], RP[R_LAM], RP[R_B])
@@ -543,7 +543,7 @@ def rls_update(F, TH, PB, EX, RP, elapsed):
 
 @_njit
 def _model_walker(i, MOD, TH, b, r, L):
-    """The MODEL rows of walker i from its identified θ (:func:`model_rows`)."""
+    """Set the MODEL rows of walker i from its identified θ (:func:`model_rows`)."""
     mS, mD = TH[0, i] + TH[1, i], TH[0, i] - TH[1, i]
     c = TH[2, i] * r / (2.0 * L)
     MOD[M_IM, 0, i], MOD[M_IM, 1, i] = 0.5 / mS, 0.5 / mD

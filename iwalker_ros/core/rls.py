@@ -255,18 +255,14 @@ class RLSIdentifier:
     # s_n = A^n s_0 + Σ A^(n-k) b u_k: two matrix products instead of 9 n array operations.
     _PENDING = 64
 
-    def pending_rows(self):
-        """A batch's buffer of samples waiting for the filters, and its next free row."""
+    def _slot(self):
         if self._pending is None:
             self._pending = np.empty((self._PENDING, 6, self.batch))
         if self._n_pending == self._PENDING:
             self._run_filters()
-        return self._pending, self._n_pending
-
-    def _slot(self):
-        buf, j = self.pending_rows()
+        j = self._n_pending
         self._n_pending = j + 1
-        return buf[j]
+        return self._pending[j]
 
     def _block(self, n):
         key = (n, self._a)

@@ -58,8 +58,9 @@ class SimConfig:
     gains: dict = field(default_factory=dict)        # backstepping/dynamic/observer/rls keys
     record_every: float = 0.01           # s between recorded samples (plots); 0 = none
     record_walkers: int = 64             # a batch records traces of its first walkers only
-    engine: str = 'auto'                 # batch: 'vector' (stacked arrays), 'loop' (one walker
-    #                                      at a time), 'auto' (vector from 16 walkers up, if
+    engine: str = 'auto'                 # 'vector' (stacked arrays, compiled; one walker
+    #                                      too), 'loop' (one walker at a time, the component
+    #                                      classes), 'auto' (vector from 16 walkers up, if
     #                                      numba is installed)
     workers: int = 1                     # batch: processes to split the walkers over
 
@@ -279,7 +280,7 @@ VECTOR_FROM = 16     # 'auto' engine: below this many walkers one-at-a-time loop
 
 
 def compiled():
-    """Whether the vector engine's loops are compiled (numba); else 'auto' runs loops."""
+    """Return whether numba compiles the vector engine's loops (else 'auto' loops)."""
     from . import fused
     return fused.available()
 
@@ -295,6 +296,8 @@ def simulate(cfg, progress=None):
     """
     setup = _Setup(cfg)
     if not setup.batched:
+        if setup.engine == 'vector':
+            return _one_compiled(cfg, progress)
         return _run_one(setup, progress)
     t0 = time.perf_counter()
     workers = min(setup.workers, setup.B)
@@ -307,6 +310,17 @@ def simulate(cfg, progress=None):
         res = _run_loops(setup, progress)
     res.metrics['wall_time_s'] = time.perf_counter() - t0
     return res
+
+
+def _one_compiled(cfg, progress):
+    """One walker through the compiled vector engine: a batch of one, given back as one."""
+    res = simulate(replace(cfg, load_mass=[cfg.load_mass], seed=[cfg.seed],
+                           cg_offset=None if cfg.cg_offset is None else [cfg.cg_offset]),
+                   progress)
+    metrics = {k: ([x[0] for x in v] if k in ('identified_theta', 'true_theta') else
+                   v[0] if isinstance(v, list) else v) for k, v in res.metrics.items()}
+    traces = {k: v[:, 0] if v.ndim == 2 else v for k, v in res.traces.items()}
+    return Result(metrics, traces, cfg, res.messages)
 
 
 def _sub_config(cfg, idx, **changes):
