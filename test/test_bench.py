@@ -85,12 +85,14 @@ def test_quick_run_reports_every_measurement():
     core = res['core']
     assert positive(core['single_speed_x_realtime']) and core['batch_size'] == 3
     assert positive(core['batch_walker_seconds_per_s'])
+    assert core['batch_compiled'] is True and positive(core['single_compiled_speed_x_realtime'])
 
 
 def test_table_is_the_default_output():
     proc = bench('--sections', 'core', '--quick', '--batch', '2')
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert 'x real time' in proc.stdout and 'walker-seconds per second' in proc.stdout
+    assert 'compiled loops (numba)' in proc.stdout
 
 
 def test_bad_options_are_refused_by_name():
