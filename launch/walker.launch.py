@@ -23,70 +23,36 @@ Launch arguments:
   activates it as soon as it is up: use it only where the walker is known to be safe to move,
   e.g. on a test stand.
 """
-import os
-
-from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
-from launch.conditions import IfCondition, UnlessCondition
+from launch.conditions import IfCondition
 from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import LifecycleNode, Node
+from launch_ros.actions import LifecycleNode
 from launch_ros.event_handlers import OnStateTransition
 from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
 
-from iwalker_ros.nodes.inner_loop import NAMES as INNER_LOOP  # noqa: I100
+from iwalker_ros.launch_graph import common_arguments, controller_nodes, PACKAGE  # noqa: I100
 
-PACKAGE = 'iwalker_ros'
-NODES = (
-    'trajectory_generator',
-    'backstepping_controller',
-    'dynamic_controller',
-    'velocity_observer',
-    'rls_identifier',
-)
 BRIDGE = 'motor_bridge'
 
 
 def generate_launch_description():
     """Declare the arguments, the controller nodes and the lifecycle motor_bridge."""
-    default_params = os.path.join(get_package_share_directory(PACKAGE), 'config',
-                                  'iwalker.yaml')
-    params_file = LaunchConfiguration('params_file')
-    namespace = LaunchConfiguration('namespace')
-    use_sim_time = LaunchConfiguration('use_sim_time')
     autostart = LaunchConfiguration('autostart')
-    overrides = {'use_sim_time': use_sim_time}
-    inner_loop = LaunchConfiguration('inner_loop')
-    entities = [
-        DeclareLaunchArgument('params_file', default_value=default_params,
-                              description='parameter YAML for all nodes'),
-        DeclareLaunchArgument('namespace', default_value='',
-                              description='namespace of every node and topic'),
-        DeclareLaunchArgument('inner_loop', default_value='false',
-                              description='run velocity_observer, dynamic_controller and '
-                                          'rls_identifier in one process (the inner_loop '
-                                          'executable): about half the CPU per step'),
-        DeclareLaunchArgument('use_sim_time', default_value='false',
-                              description='run on /clock instead of the wall clock'),
+    entities = common_arguments('false', 'run on /clock instead of the wall clock') + [
         DeclareLaunchArgument('autostart', default_value='false',
                               description='configure and activate motor_bridge at once '
                                           '(default off: arm the walker deliberately)'),
     ]
-    for name in NODES:
-        alone = {'condition': UnlessCondition(inner_loop)} if name in INNER_LOOP else {}
-        entities.append(Node(
-            package=PACKAGE, executable=name, name=name, namespace=namespace,
-            parameters=[params_file, overrides], output='screen', emulate_tty=True, **alone))
-    # the same three nodes in one process (no name=: it would rename all three)
-    entities.append(Node(
-        package=PACKAGE, executable='inner_loop', namespace=namespace,
-        parameters=[params_file, {'use_sim_time': use_sim_time}], output='screen',
-        emulate_tty=True, condition=IfCondition(inner_loop)))
+    entities += controller_nodes()
     bridge = LifecycleNode(
-        package=PACKAGE, executable=BRIDGE, name=BRIDGE, namespace=namespace,
-        parameters=[params_file, overrides], output='screen', emulate_tty=True)
+        package=PACKAGE, executable=BRIDGE, name=BRIDGE,
+        namespace=LaunchConfiguration('namespace'),
+        parameters=[LaunchConfiguration('params_file'),
+                    {'use_sim_time': LaunchConfiguration('use_sim_time')}],
+        output='screen', emulate_tty=True)
     entities.append(bridge)
     # autostart: configure once the process is up, activate when configuring succeeded
     entities.append(RegisterEventHandler(
