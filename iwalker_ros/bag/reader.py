@@ -91,12 +91,8 @@ class McapFile:
         if summary_start:
             summary = self._read(summary_start, size - 37 - summary_start)
             for op, _, body in mcapio.iter_records(summary):
-                if op == mcapio.OP_SCHEMA:
-                    s = mcapio.parse_schema(body)
-                    self.schemas[s['id']] = s
-                elif op == mcapio.OP_CHANNEL:
-                    c = mcapio.parse_channel(body)
-                    self.channels[c['id']] = c
+                if self._take_definition(op, body):
+                    pass
                 elif op == mcapio.OP_CHUNK_INDEX:
                     self.chunk_indexes.append(mcapio.parse_chunk_index(body))
                 elif op == mcapio.OP_STATISTICS:
@@ -112,13 +108,21 @@ class McapFile:
         for op, _, body in mcapio.iter_records(data):
             self._scan_record(op, body)
 
-    def _scan_record(self, op, body):
+    def _take_definition(self, op, body):
+        """Keep a Schema or Channel record (summary or data section); False for others."""
         if op == mcapio.OP_SCHEMA:
             s = mcapio.parse_schema(body)
             self.schemas[s['id']] = s
         elif op == mcapio.OP_CHANNEL:
             c = mcapio.parse_channel(body)
             self.channels[c['id']] = c
+        else:
+            return False
+        return True
+
+    def _scan_record(self, op, body):
+        if self._take_definition(op, body):
+            pass
         elif op == mcapio.OP_MESSAGE:
             self._scanned.append(mcapio.parse_message(body))
         elif op == mcapio.OP_CHUNK:
