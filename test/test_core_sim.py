@@ -124,6 +124,20 @@ def test_without_numba_the_vector_engine_runs_in_python_with_the_same_results():
                                    err_msg=key)
 
 
+def test_workers_split_a_compiled_batch_without_changing_it():
+    n = 20                                         # the vector engine from 16 walkers
+    cfg = dict(load_mass=list(np.linspace(26.0, 46.0, n)), seed=list(range(1, n + 1)),
+               observer='smo', noise=0.02, adaptive=True, duration=6.0, transient=2.0,
+               record_every=0.1)
+    one = simulate(SimConfig(**cfg))
+    two = simulate(SimConfig(workers=2, **cfg))
+    for key in KEYS:
+        if key != 'wall_time_s':
+            np.testing.assert_allclose(one.metrics[key], two.metrics[key], rtol=1e-9,
+                                       err_msg=key)
+    np.testing.assert_allclose(one.traces['x'], two.traces['x'], rtol=1e-9)
+
+
 def test_metrics_object_has_the_design_keys():
     r = simulate(SimConfig(observer='smo', noise=0.02, adaptive=True, duration=25.0,
                            record_every=0))
