@@ -1,15 +1,17 @@
 """
-One control step of a batch of walkers as one compiled loop over the walkers (numba).
+The closed loop of a batch of walkers as one compiled loop over the walkers (numba).
 
 The batch engine of :mod:`.sim` keeps the right/left wheel pair stacked in (2, B) arrays.
-Written as numpy array operations, a step is ~100 calls of a microsecond each that each
+Written as numpy array operations, a control step was ~100 calls of a microsecond that each
 pass over the whole batch; here the same equations, in the same order, run walker by walker
-in one loop that numba compiles (``iwalker bench``: README, Performance). The formulas are
-those of :mod:`.observers`, :mod:`.control` and :class:`.plant.Plant`, in the modal
-coordinates S = R + L, D = R − L where M̄ is diagonal (m_S = θ1 + θ2, m_D = θ1 − θ2).
+in loops that numba compiles (:func:`run`: the steps between blocks; :func:`poses`, the
+dead reckoning and the least squares; ``iwalker bench``: README, Performance). The formulas
+are those of :mod:`.observers`, :mod:`.control`, :mod:`.odometry`, :mod:`.rls` (whose
+least-squares step and projection are used as they are) and :class:`.plant.Plant`, in the
+modal coordinates S = R + L, D = R − L where M̄ is diagonal (m_S = θ1 + θ2, m_D = θ1 − θ2).
 
-``available()`` says whether numba is installed; without it a batch runs walker by walker
-(``SimConfig.engine = 'loop'``), which gives the same results.
+``available()`` says whether numba is installed; without it these functions run as Python
+(the same results, slowly) and ``SimConfig.engine = 'auto'`` runs a batch walker by walker.
 """
 import math
 
@@ -23,11 +25,9 @@ except ImportError:                    # pragma: no cover
     numba = None
 
 
-def _njit(f=None, **kw):
+def _njit(f):
     """Compile f with numba (cached on disk), or keep it as it is without numba."""
-    if f is None:
-        return lambda g: _njit(g, **kw)
-    return f if numba is None else numba.njit(cache=True, nogil=True, **kw)(f)
+    return f if numba is None else numba.njit(cache=True, nogil=True)(f)
 
 
 # the identifier's scalar maths (one home, rls.py), for the compiled batch loop below
@@ -37,9 +37,8 @@ _least_squares, _project, _regressors = (
 OBSERVERS = {'none': 0, 'hgo': 1, 'smo': 2, 'differentiator': 3}
 LAWS = {'pd': 0, 'smc': 1, 'pi': 2}
 
-# the model coefficients (rows of MODEL) and the controller gains (GAINS)
+# the model coefficients (rows of MODEL, model_rows)
 M_IM, M_BIM, M_NIM, M_MH, M_NH = range(5)
-N_GAINS = 9
 
 
 def available():
@@ -48,9 +47,7 @@ def available():
 
 def model_rows(t1, t2, t3, b, r, L, B):
     """
-    Return the (5, 2, B) coefficients of the nominal/identified model M̄, C̄.
-
-    (ReducedModel in the modal coordinates.)
+    Return the (5, 2, B) coefficients of the nominal/identified model M̄, C̄ (ReducedModel).
 
     accel: η̈ = ½ M̄⁻¹ (τ − C̄ η̇) in (S, D); torque: ½ (M̄ u + C̄ η̇) in (S, D); with
     C̄ η̇ = (b S − c D², b D + c D S), c = θ3 r / 2L.
@@ -67,7 +64,7 @@ def model_rows(t1, t2, t3, b, r, L, B):
 
 def gains(kp=0.0, kd=0.0, lam=0.0, k1=0.0, inv_eps=0.0, lim=0.0, max_lead=0.0,
           pi_kp=0.0, pi_ki=0.0):
-    """Return the controller gains as the float array :func:`drive` takes."""
+    """Return the controller gains as the float array :func:`run` takes."""
     return np.array([kp, kd, lam, k1, inv_eps, lim, max_lead, pi_kp, pi_ki], dtype=float)
 
 
@@ -90,12 +87,13 @@ def observer_gains(kind, g, dt):
  R_HT, R_ADOT) = range(15)
 
 
-def rls_params(rls):
+def rls_params(ident):
     """Return the settings of an RLSIdentifier (its filter at its dt) as the array RP."""
-    w = rls.walker
-    return np.array([rls._a, rls._lam_d, w.motor_damping, rls.alpha, rls.threshold, rls.beta,
-                     rls.p_max, rls.m_lo, rls.m_hi, rls.d_hi, w.wheel_radius, w.wheel_mass,
-                     w.wheel_inertia, w.half_track, w.wheel_radius / (2.0 * w.half_track)])
+    w = ident.walker
+    return np.array([ident._a, ident._lam_d, w.motor_damping, ident.alpha, ident.threshold,
+                     ident.beta, ident.p_max, ident.m_lo, ident.m_hi, ident.d_hi,
+                     w.wheel_radius, w.wheel_mass, w.wheel_inertia, w.half_track,
+                     w.wheel_radius / (2.0 * w.half_track)])
 
 
 @_njit
