@@ -139,17 +139,6 @@ def build_parser():
 
 
 # ----------------------------------------------------------------------------- parameters
-def _flatten(d, prefix=''):
-    out = {}
-    for k, v in d.items():
-        key = f'{prefix}{k}'
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + '.'))
-        else:
-            out[key] = v
-    return out
-
-
 def read_params_file(path):
     """
     walker.*, gains, sim.* and the choices from a ROS 2 parameter YAML file.
@@ -158,6 +147,8 @@ def read_params_file(path):
     keys that mean nothing to the simulation (rates, timeouts, topic options) are ignored.
     """
     import yaml
+
+    from .config import flatten
     try:
         with open(path) as f:
             doc = yaml.safe_load(f) or {}
@@ -175,7 +166,7 @@ def read_params_file(path):
         params = section.get('ros__parameters', {})
         if not isinstance(params, dict):
             raise UsageError(f'--params-file {path}: {name}.ros__parameters is not a mapping')
-        for key, value in _flatten(params).items():
+        for key, value in flatten(params).items():
             if key.startswith('walker.'):
                 walker[key[len('walker.'):]] = value
             elif key.startswith('sim.'):
