@@ -131,7 +131,8 @@ def build_parser():
     p.add_argument('--engine', choices=('auto', 'vector', 'loop'), default='auto',
                    help='vector: the compiled loop (numba; one walker too, after ~0.6 s of '
                    'set-up), loop: walker by walker through the component classes; auto: '
-                   'vector for batches of 16 or more, else loop')
+                   'vector for batches of 16 or more and for one walker from 60 000 steps, '
+                   'else loop')
     p.add_argument('--json', action='store_true', help='print one JSON object (SI units)')
     p.add_argument('--plot', metavar='DIR', help='write PNG figures to DIR')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')

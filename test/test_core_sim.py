@@ -64,6 +64,14 @@ def test_one_walker_on_the_compiled_engine_gives_the_component_classes_results(c
                                    err_msg=key)
 
 
+def test_auto_runs_one_walker_compiled_only_where_its_set_up_pays():
+    from iwalker_ros.core.sim import _Setup, one_walker_engine
+    assert one_walker_engine(_Setup(SimConfig(duration=30.0))) == 'loop'
+    assert one_walker_engine(_Setup(SimConfig())) == 'vector'      # one figure eight, 251 s
+    assert one_walker_engine(_Setup(SimConfig(engine='loop'))) == 'loop'
+    assert one_walker_engine(_Setup(SimConfig(duration=1.0, engine='vector'))) == 'vector'
+
+
 def _as_batch(res):
     m = {k: ([[x] for x in v] if k in ('identified_theta', 'true_theta') else
              v if k == 'sim_time_s' or v is None else [v]) for k, v in res.metrics.items()}

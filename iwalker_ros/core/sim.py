@@ -60,8 +60,9 @@ class SimConfig:
     record_walkers: int = 64             # a batch records traces of its first walkers only
     engine: str = 'auto'                 # 'vector' (stacked arrays, compiled; one walker
     #                                      too), 'loop' (one walker at a time, the component
-    #                                      classes), 'auto' (vector from 16 walkers up, if
-    #                                      numba is installed)
+    #                                      classes), 'auto' (if numba is installed: vector
+    #                                      from 16 walkers up, and for one walker from
+    #                                      60 000 steps)
     workers: int = 1                     # batch: processes to split the walkers over
 
 
@@ -277,6 +278,17 @@ class _Setup:
 
 
 VECTOR_FROM = 16     # 'auto' engine: below this many walkers one-at-a-time loops are faster
+# 'auto', one walker: the compiled loop from this many steps, where its set-up (~0.6 s to
+# load it in a new process) costs less than it saves (~10 µs a step)
+ONE_COMPILED_FROM = 60_000
+
+
+def one_walker_engine(setup):
+    """Return the engine that runs one walker: 'vector' (compiled) or 'loop' (classes)."""
+    if setup.engine != 'auto':
+        return setup.engine
+    return 'vector' if setup.n_pre + setup.n_steps >= ONE_COMPILED_FROM and compiled() \
+        else 'loop'
 
 
 def compiled():
@@ -296,7 +308,7 @@ def simulate(cfg, progress=None):
     """
     setup = _Setup(cfg)
     if not setup.batched:
-        if setup.engine == 'vector':
+        if one_walker_engine(setup) == 'vector':
             return _one_compiled(cfg, progress)
         return _run_one(setup, progress)
     t0 = time.perf_counter()
