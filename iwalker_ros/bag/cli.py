@@ -265,25 +265,31 @@ def replay_main(argv=None):
         rclpy.shutdown(context=context)
 
 
-def _report_parser():
-    p = argparse.ArgumentParser(
-        prog='iwalker report',
-        description='Tracking metrics (DESIGN section 6, the keys of iwalker sim --json) and '
-                    'thesis-style plots from a recorded walk: ground_truth (or odom) against '
-                    'reference, torques from wheel_effort_cmd, the observer against '
-                    'joint_states velocity, the last identified_params.')
+def _walk_parser(prog, description, plot_help, params_help):
+    """Return a parser with the options of the commands that read a walk (report, identify)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument('bag', help='bag directory (or one .mcap file)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
-    p.add_argument('--plot', metavar='DIR', help='write the figures to DIR')
+    p.add_argument('--plot', metavar='DIR', help=plot_help)
+    p.add_argument('--namespace', metavar='NS',
+                   help="the walker's namespace in the bag (default: the only one)")
+    p.add_argument('--params-file', metavar='YAML',
+                   help='parameter file laid over config/iwalker.yaml (' + params_help + ')')
+    return p
+
+
+def _report_parser():
+    p = _walk_parser(
+        'iwalker report',
+        'Tracking metrics (DESIGN section 6, the keys of iwalker sim --json) and '
+        'thesis-style plots from a recorded walk: ground_truth (or odom) against '
+        'reference, torques from wheel_effort_cmd, the observer against '
+        'joint_states velocity, the last identified_params.',
+        'write the figures to DIR', 'walker.torque_limit for the saturation fraction')
     p.add_argument('--transient', type=float, default=None, metavar='S',
                    help='RMS/max errors over t >= S of the reference clock (default 20)')
     p.add_argument('--until', type=float, default=None, metavar='S',
                    help='only samples up to S s of reference time (e.g. the demo --duration)')
-    p.add_argument('--namespace', metavar='NS',
-                   help="the walker's namespace in the bag (default: the only one)")
-    p.add_argument('--params-file', metavar='YAML',
-                   help='parameter file laid over config/iwalker.yaml (walker.torque_limit '
-                        'for the saturation fraction)')
     return p
 
 
@@ -371,23 +377,16 @@ def report_main(argv=None):
 
 
 def _identify_parser():
-    p = argparse.ArgumentParser(
-        prog='iwalker identify',
-        description="The RLS identifier run offline over a recorded walk's joint_states, "
-                    'wheel_states and wheel_effort_cmd (the stamp pairing and core of the '
-                    'rls_identifier node): the load mass and CG offset with their convergence, '
-                    'and the online estimate recorded on identified_params. Walker parameters '
-                    'and RLS gains: config/iwalker.yaml, then --params-file (a bag does not '
-                    'record parameters).')
-    p.add_argument('bag', help='bag directory (or one .mcap file)')
-    p.add_argument('--json', action='store_true', help='print one JSON object')
-    p.add_argument('--plot', metavar='DIR', help='write the figure of the estimates to DIR')
-    p.add_argument('--params-file', metavar='YAML',
-                   help='parameter file laid over config/iwalker.yaml (walker.* and the '
-                        'rls_identifier gains the walk was recorded with)')
-    p.add_argument('--namespace', metavar='NS',
-                   help="the walker's namespace in the bag (default: the only one)")
-    return p
+    return _walk_parser(
+        'iwalker identify',
+        "The RLS identifier run offline over a recorded walk's joint_states, "
+        'wheel_states and wheel_effort_cmd (the stamp pairing and core of the '
+        'rls_identifier node): the load mass and CG offset with their convergence, '
+        'and the online estimate recorded on identified_params. Walker parameters '
+        'and RLS gains: config/iwalker.yaml, then --params-file (a bag does not '
+        'record parameters).',
+        'write the figure of the estimates to DIR',
+        'walker.* and the rls_identifier gains the walk was recorded with')
 
 
 def _print_identify(res, notes):
