@@ -152,3 +152,15 @@ def test_encoder_quantises_to_counts():
 def test_encoder_refuses_an_unknown_noise_model():
     with pytest.raises(ValueError, match='noise_model'):
         Encoder(noise=0.01, model='pink')
+
+
+@pytest.mark.parametrize('model', ['uniform', 'gaussian'])
+def test_a_batch_encoder_measures_as_one_encoder_per_walker(model):
+    seeds = [3, 4, 5]
+    batch = Encoder(noise=0.02, model=model, seed=seeds, block=64)
+    ones = [Encoder(noise=0.02, model=model, seed=s) for s in seeds]
+    er, el = np.array([1.0, 2.0, 3.0]), np.array([-1.0, 0.5, 0.0])
+    for _ in range(150):                        # across block boundaries
+        br, bl = batch.measure(er, el)
+        for i, one in enumerate(ones):
+            assert (br[i], bl[i]) == pytest.approx(one.measure(er[i], el[i]), abs=1e-15)

@@ -197,6 +197,8 @@ class Encoder:
             if self._i >= self.block:
                 self._draw()
             nr, nl = self._buf[self._i]
+            if self.batch is not None:         # unit draws (see _draw)
+                nr, nl = nr * self.span + self.lo, nl * self.span + self.lo
             self._i += 1
             eta_r, eta_l = eta_r + nr, eta_l + nl
         return eta_r, eta_l
