@@ -122,10 +122,9 @@ def _f(S, D, A0, A1, b0, b1, g0, g1):
 
 @_njit
 def run(n, k0, drive, obs_init, pose_given, obs, law, has_noise, q, noise, n_lo, n_span,
-        i_noise, Y, OB, og,
-        MOD, half_b, dt, SC, WD, AD, ED, LAST, G, INTEG, KIN, REF, n_outer, OD, i_od, ODS,
-        OPOSE, POSE, OPU, ERR, PL, PX, PHI, E, TM, w, RAW, TAU, VEL, WDB, ERRB, OPB, j0, st,
-        sums, feed, adaptive, F, TH, PB, EX, RP, RS, nom_b, nom_r, nom_L):
+        i_noise, Y, OB, og, MOD, half_b, dt, SC, WD, AD, ED, LAST, G, INTEG, KIN, REF, n_outer,
+        OD, i_od, ODS, OPOSE, POSE, OPU, ERR, PL, PX, PHI, E, TM, w, RAW, TAU, VEL, WDB, ERRB,
+        OPB, j0, st, sums, feed, adaptive, F, TH, PB, EX, RP, RS, nom_b, nom_r, nom_L):
     """
     Run n control steps k0, k0 + 1, ... of B walkers in one loop: the closed loop of sim.
 

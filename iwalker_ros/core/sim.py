@@ -564,9 +564,6 @@ def _record(rec, t, x, y, a, xr, yr, ar, errs, tr, tl, wr, wl, vr, vl, wheel_ref
 
 
 # ------------------------------------------------------------------------------ a batch
-_SIGN = np.array([[1.0], [-1.0]])
-
-
 class _BatchPlant:
     """
     RK4 of (2.10)+(2.1) for B walkers in the modal coordinates S = ω_R + ω_L, D = ω_R − ω_L.
@@ -638,10 +635,9 @@ class _BatchOdometry:
         self.hr, self.cw = 0.5 * odom.r, 0.5 * odom.r / odom.L
 
     def update(self, P):
-        """P: (n, 2, B) wheel angles (R, L) of n samples; returns the pose after them."""
+        """Advance over P: (n, 2, B) wheel angles (R, L) of n samples."""
         self._dead_reckoning(np.ascontiguousarray(P), self.S, self.D, self.x, self.y,
                              self.alpha, self.cw, self.hr)
-        return self.x.copy(), self.y.copy(), self.alpha.copy()
 
 
 def _run_batch(S, progress):
@@ -696,15 +692,23 @@ def _run_batch(S, progress):
     none3, none2 = np.zeros((3, 0)), np.zeros((2, 0))
     od_buf = np.empty((0 if S.pose_truth else n_outer + 1, 2, B))
     empty = np.empty((0, 2, B))
-    F = TH = PB = EX = RP = None
+    no_params = np.zeros(15)
+    # the identifier's state in fused.run: empty until its filters run sample by sample
+    F, TH, PB, EX, RP = np.zeros((0, 3, 6)), none3, np.zeros((3, 3, 0)), np.zeros(0), None
     started = False                  # the observer starts at the first measurement
     OPOSE, ODS = none3, none2        # the dead reckoning's (x, y, α) and (S, D)
+
+    def noise_rows():
+        """Rows of unit draws left for the steps (drawn anew when none are)."""
+        if encoder._i >= encoder.block:
+            encoder._draw()
+        return encoder.block - encoder._i
 
     def steps(n, k, drive, n_od, pose_given=False, j=0):
         """Run n steps from k (fused.run); returns the odometry rows then in od_buf."""
         nonlocal started, F, TH, PB, EX, RP
-        if has_noise and encoder._i >= encoder.block:
-            encoder._draw()
+        if has_noise:
+            noise_rows()
         feed = rls is not None and rls.filters is not None
         if feed and RP is None:
             if rls._dt != dt:
@@ -725,9 +729,8 @@ def _run_batch(S, progress):
             np.stack(plant.pose) if pose_given else none3, OPU, ERR, plant.PL, plant.X,
             plant.PHI, plant.E, plant.TM, plant.w, bufs['raw'], bufs['tau'],
             bufs.get('vel', empty), bufs['wd'], bufs['errs'], bufs['odom'], j, plant.buf,
-            plant.sums, feed, bool(cfg.adaptive), F if feed else np.zeros((0, 3, 6)),
-            TH if feed else none3, PB if feed else np.zeros((3, 3, 0)),
-            EX if feed else np.zeros(0), RP if feed else np.zeros(15), RS, nom.b, nom.r, nom.L)
+            plant.sums, feed, bool(cfg.adaptive), F, TH, PB, EX, RP if feed else no_params, RS,
+            nom.b, nom.r, nom.L)
         started = True
         if has_noise:
             encoder._i += n
@@ -785,9 +788,7 @@ def _run_batch(S, progress):
         if S.pose_truth:                 # each outer step starts with the pose of the flush
             n = min(n, n_outer - k % n_outer)
         if has_noise:
-            if encoder._i >= encoder.block:
-                encoder._draw()
-            n = min(n, encoder.block - encoder._i)
+            n = min(n, noise_rows())
         if rec_rls:
             n = min(n, (-k) % S.rec_every + 1)
         if rls is not None and rls.filters is None:
