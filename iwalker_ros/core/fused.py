@@ -68,18 +68,22 @@ def gains(kp=0.0, kd=0.0, lam=0.0, k1=0.0, inv_eps=0.0, lim=0.0, max_lead=0.0,
     return np.array([kp, kd, lam, k1, inv_eps, lim, max_lead, pi_kp, pi_ki], dtype=float)
 
 
-def observer_gains(kind, g, dt):
-    """(hgo: l1, l2 | smo: a1, a2, k1, k2, boundary | differentiator: a) as a float array."""
+def observer_gains(obs, dt):
+    """
+    Return the gains of an observer of :mod:`.observers` (None: 'none') as the array run takes.
+
+    hgo: (l1, l2), smo: (a1, a2, k1, k2, boundary), differentiator: the low-pass
+    coefficient 1 − exp(−ω_c dt) of its step.
+    """
+    out = np.zeros(5)
+    kind = None if obs is None else obs.kind
     if kind == 'hgo':
-        e = g['hgo_epsilon']
-        return np.array([g['hgo_a1'] / e, g['hgo_a2'] / e ** 2, 0.0, 0.0, 0.0])
-    if kind == 'smo':
-        return np.array([g['smo_a1'], g['smo_a2'], g['smo_k1'], g['smo_k2'],
-                         g['smo_boundary']])
-    if kind == 'differentiator':
-        wc = 2.0 * math.pi * g['differentiator_cutoff_hz']
-        return np.array([1.0 - math.exp(-wc * dt), 0.0, 0.0, 0.0, 0.0])
-    return np.zeros(5)
+        out[:2] = obs.l1, obs.l2
+    elif kind == 'smo':
+        out[:] = obs.a1, obs.a2, obs.k1, obs.k2, obs.boundary
+    elif kind == 'differentiator':
+        out[0] = 1.0 - math.exp(-obs.wc * dt)
+    return out
 
 
 # the identifier's settings (rows of RP, rls_params)

@@ -669,7 +669,8 @@ def _run_batch(S, progress):
     odom = DeadReckoning(r, L, S.pose0, anchor_time=S.anchor_time)
     # the observer (its state OB = (P, V, X)); 'none' passes the angles and the true velocity
     obs_kind = fused.OBSERVERS[cfg.observer]
-    og = fused.observer_gains(cfg.observer, S.g['observer'], dt)
+    og = fused.observer_gains(None if cfg.observer == 'none' else make_observer(
+        cfg.observer, S.nominal, **S.g['observer']), dt)
     OB = np.zeros((3, 2, B))
     P, V = OB[0], OB[1]
     Y = np.empty((2, B))
