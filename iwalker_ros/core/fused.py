@@ -52,13 +52,10 @@ def model_rows(t1, t2, t3, b, r, L, B):
     accel: η̈ = ½ M̄⁻¹ (τ − C̄ η̇) in (S, D); torque: ½ (M̄ u + C̄ η̇) in (S, D); with
     C̄ η̇ = (b S − c D², b D + c D S), c = θ3 r / 2L.
     """
-    mS, mD = t1 + t2, t1 - t2
-    c = t3 * r / (2.0 * L)
+    TH = np.empty((3, B))
+    TH[0], TH[1], TH[2] = t1, t2, t3
     out = np.empty((5, 2, B))
-    for k, (S, D) in ((M_IM, (0.5 / mS, 0.5 / mD)), (M_NIM, (0.5 * c / mS, -0.5 * c / mD)),
-                      (M_MH, (0.5 * mS, 0.5 * mD)), (M_NH, (-0.5 * c, 0.5 * c))):
-        out[k, 0], out[k, 1] = S, D       # a row each (scalars or (B,) arrays)
-    out[M_BIM] = out[M_IM] * b
+    _model_rows_into(out, TH, b, r, L)
     return out
 
 
@@ -540,6 +537,13 @@ def rls_update(F, TH, PB, EX, RP, elapsed):
     for i in range(F.shape[0]):
         n += _ls_walker(i, F, TH, PB, EX, RP, elapsed)
     return n
+
+
+@_njit
+def _model_rows_into(MOD, TH, b, r, L):
+    """Set the MODEL rows of every walker from θ (3, B) (:func:`model_rows`)."""
+    for i in range(TH.shape[1]):
+        _model_walker(i, MOD, TH, b, r, L)
 
 
 @_njit
